@@ -1,0 +1,26 @@
+# Every target builds .venv (and reinstalls) when it is missing or pyproject.toml changed.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: test bench demo paper clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m bench.timing
+	$(PY) -m bench.paper_example --out bench/results
+
+paper: $(STAMP)
+	$(PY) -m bench.paper_example --out bench/results
+
+clean:
+	rm -rf $(VENV) .pytest_cache
