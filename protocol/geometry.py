@@ -23,9 +23,9 @@ _SMALL_ANGLE = 1e-4
 
 
 # Levi-Civita symbol: cross(a, b)_i = eps_ijk a_j b_k and hat(v)_ij = -eps_ijk v_k.
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+LEVI_CIVITA = np.zeros((3, 3, 3))
+LEVI_CIVITA[0, 1, 2] = LEVI_CIVITA[1, 2, 0] = LEVI_CIVITA[2, 0, 1] = 1.0
+LEVI_CIVITA[0, 2, 1] = LEVI_CIVITA[2, 1, 0] = LEVI_CIVITA[1, 0, 2] = -1.0
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -34,12 +34,12 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ``np.cross`` spends tens of microseconds per call on argument handling; one
     einsum against the Levi-Civita symbol does the same product several times faster.
     """
-    return np.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, a, b)
+    return np.einsum("ijk,...j,...k->...i", LEVI_CIVITA, a, b)
 
 
 def hat(v: np.ndarray) -> np.ndarray:
     """Skew matrix of ``v`` (``hat(a) @ b == cross(a, b)``); ``(..., 3) -> (..., 3, 3)``."""
-    return np.einsum("ijk,...k->...ij", -_LEVI_CIVITA, np.asarray(v, dtype=float))
+    return np.einsum("ijk,...k->...ij", -LEVI_CIVITA, np.asarray(v, dtype=float))
 
 
 def vee(m: np.ndarray) -> np.ndarray:

@@ -1,0 +1,357 @@
+"""The paper's geometric controller for n quadrotors carrying a rigid payload on links.
+
+One call of :meth:`Controller.update` computes, vectorized over vehicles:
+
+1. the desired payload force and moment ``F_d, M_d`` (Fd), (Md);
+2. their minimum-norm allocation ``mu_id`` through the pseudo-inverse of the
+   constant matrix ``P`` (muid), computed once;
+3. the link forces ``mu_i = q_i q_i^T mu_id`` (mui) and desired link directions
+   ``q_id = -mu_id / |mu_id|`` (qid);
+4. the parallel and normal thrust components ``u_i^par`` (uip) and
+   ``u_i^perp`` (uiperp) with the attachment-point accelerations ``a_i`` (ai);
+5. the vehicles' commanded attitudes ``R_ic`` (b3i and b1_i), body rates
+   ``Omega_ic`` and thrusts ``f_i = -u_i . R_i e3`` (fi).
+
+Derivatives of the desired link directions. The paper uses ``omega_id = q_id x
+dq_id/dt`` and its rate. ``q_id`` depends on the state through the feedback
+terms, so differencing it from one cycle to the next amplifies noise. Here they
+are taken *along the reference* (``feedforward="reference"``): the reference
+fixes, through the same equations with zero tracking error, a desired link
+direction ``q_id*(t)`` and vehicle attitude ``R_ic*(t)`` that depend on time
+only; their derivatives are computed exactly by Taylor-mode differentiation
+(:mod:`gcs.taylor`). At convergence ``q_id = q_id*`` and ``R_ic = R_ic*``, so
+these are the paper's terms exactly; away from it they differ by terms that
+vanish with the tracking error. ``feedforward="zero"`` sets ``omega_id,
+domega_id/dt`` and ``Omega_ic`` to zero instead, for comparison.
+
+The vehicles' angular accelerations ``dOmega_ic/dt`` are not produced: a
+MAVLink attitude target carries attitude, body rate and thrust only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from protocol.geometry import E3, cross, hat
+from protocol.state import SystemState
+from protocol.system import ControllerGains, System
+
+from . import taylor
+from .trajectory import ReferenceSample
+
+Feedforward = Literal["closed_loop", "reference", "zero"]
+
+
+class ControlError(RuntimeError):
+    """The controller cannot produce a valid command (e.g. a zero desired thrust direction)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Commands:
+    """Output of one control cycle.
+
+    Attributes (n vehicles; NED unless noted)
+    ----------
+    attitude : (n, 3, 3), commanded attitudes R_ic, body FRD to NED
+    body_rate : (n, 3), rad/s, commanded body rates Omega_ic (body frame of R_ic)
+    thrust : (n,), N, thrust to apply, within [0, max_thrust]
+    thrust_demand : (n,), N, ``f_i = -u_i . R_i e3`` before the limits
+    thrust_saturated : (n,), bool, demand outside [0, max_thrust]
+    force : (n, 3), N, ideal control force u_i of the simplified model
+    F_d : (3,), N, desired resultant force on the payload
+    M_d : (3,), N·m, desired moment on the payload, payload body frame
+    mu_d : (n, 3), N, desired link forces on the payload mu_id
+    q_d : (n, 3), desired link directions q_id
+    omega_d : (n, 3), rad/s, desired link angular velocities used
+    tension_d : (n,), N, commanded tension along the actual link, ``-q_i . mu_id``
+    tension_not_positive : (n,), bool, ``tension_d <= 0`` (a cable would go slack)
+    """
+
+    attitude: np.ndarray
+    body_rate: np.ndarray
+    thrust: np.ndarray
+    thrust_demand: np.ndarray
+    thrust_saturated: np.ndarray
+    force: np.ndarray
+    F_d: np.ndarray
+    M_d: np.ndarray
+    mu_d: np.ndarray
+    q_d: np.ndarray
+    omega_d: np.ndarray
+    tension_d: np.ndarray
+    tension_not_positive: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class LinkFeedforward:
+    """Feed-forward along the reference: link directions and vehicle attitudes as functions of t.
+
+    Attributes
+    ----------
+    q_d : (n, 3), q_id*(t)
+    omega_d : (n, 3), rad/s, ``q_id* x dq_id*/dt``
+    omega_d_dot : (n, 3), rad/s², ``q_id* x d²q_id*/dt²``
+    attitude : (n, 3, 3), R_ic*(t)
+    body_rate : (n, 3), rad/s, ``vee(R_ic*^T dR_ic*/dt)``
+    """
+
+    q_d: np.ndarray
+    omega_d: np.ndarray
+    omega_d_dot: np.ndarray
+    attitude: np.ndarray
+    body_rate: np.ndarray
+
+
+# Jet length of the link-level feed-forward: q_id* to its third derivative, which
+# the vehicle body rate needs (u_i* contains d²x_i*/dt², its rate the third).
+_LINK_JET = 4
+
+
+class Controller:
+    """The paper's controller for one system; holds only constants.
+
+    Parameters
+    ----------
+    system : System
+    gains : ControllerGains, optional
+        defaults to the gains of the system description.
+    feedforward : "reference" or "zero"
+        how the derivatives of ``q_id`` and ``R_ic`` are obtained (module docstring).
+    """
+
+    def __init__(self, system: System, gains: ControllerGains | None = None, feedforward: Feedforward = "closed_loop"):
+        if feedforward not in ("closed_loop", "reference", "zero"):
+            raise ValueError(f"feedforward must be 'closed_loop', 'reference' or 'zero', got {feedforward!r}")
+        self.system = system
+        self.gains = gains if gains is not None else system.controller_gains
+        self.feedforward = feedforward
+        p = system.allocation
+        # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant).
+        self._allocation_pinv = p.T @ np.linalg.inv(p @ p.T)
+        self._inertia_inv = np.linalg.inv(system.payload_inertia)
+        self._ml = system.vehicle_mass * system.link_length
+
+    # -- feed-forward along the reference -------------------------------------------
+
+    def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
+        """Desired link directions and vehicle attitudes along the reference, with exact rates."""
+        s = self.system
+        n = s.n
+        L = _LINK_JET
+        g_e3 = s.gravity * E3
+        pos = reference.position_jet
+        att = reference.attitude_jet
+        omega = reference.angular_velocity_jet[:L + 1]
+        J0 = s.payload_inertia
+        # Zero-error force and moment: F = m0 (xdd0d - g e3), M = W x J0 W + J0 dW/dt.
+        force = s.payload_mass * taylor.derivative(taylor.derivative(pos))[:L]
+        force[0] -= s.payload_mass * g_e3
+        j_omega = np.einsum("ab,kb->ka", J0, omega)
+        moment = taylor.cross(omega, j_omega)[:L] + np.einsum("ab,kb->ka", J0, taylor.derivative(omega))[:L]
+        wrench = np.concatenate([taylor.contract("ba,b->a", att, force), moment], axis=1)
+        mu_body = np.einsum("ij,kj->ki", self._allocation_pinv, wrench).reshape(L, n, 3)
+        mu = taylor.contract("ab,nb->na", att, mu_body)
+        q = -taylor.normalize(mu)
+        q_dot = taylor.derivative(q)
+        q_ddot = taylor.derivative(q_dot)
+        # Vehicle positions x_i* = x0d + R0d rho_i - l_i q_i*, and u_i* = m_i (xdd_i* - g e3) + mu_i*.
+        x = pos[:L, None, :] + np.einsum("kab,nb->kna", att[:L], s.attach) - s.link_length[:, None] * q
+        u = s.vehicle_mass[:, None] * taylor.derivative(taylor.derivative(x)) + mu[:2]
+        u[0] -= s.vehicle_mass[:, None] * g_e3
+        attitude = _attitude_from_thrust_jet(u, s.yaw_reference)
+        body_rate = taylor.vee_of_skew_product(attitude, taylor.derivative(attitude))[0]
+        return LinkFeedforward(
+            q_d=q[0],
+            omega_d=cross(q[0], q_dot[0]),
+            omega_d_dot=cross(q[0], q_ddot[0]),
+            attitude=attitude[0],
+            body_rate=body_rate,
+        )
+
+    # -- desired link forces along the closed-loop flow ----------------------------
+
+    def _desired_link_forces(self, x0, v0, R0, W0, reference: ReferenceSample):
+        """Jets of ``F_d`` (Fd), ``M_d`` (Md) and ``mu_id`` (muid) from jets of the payload state.
+
+        All state jets have the same length L (1 = plain values); shapes (L, 3),
+        (L, 3, 3). Returns ``F_d (L, 3)``, ``M_d (L, 3)``, ``mu_d (L, n, 3)``.
+        """
+        s, k = self.system, self.gains
+        L = x0.shape[0]
+        J0 = s.payload_inertia
+        pos = reference.position_jet
+        att = reference.attitude_jet[:L]
+        vel = taylor.derivative(pos)
+        acc = taylor.derivative(vel)[:L]
+        w_d = reference.angular_velocity_jet[:L + 1]
+        F_d = s.payload_mass * (-k.k_x0 * (x0 - pos[:L]) - k.k_v0 * (v0 - vel[:L]) + acc)
+        F_d[0] -= s.payload_mass * s.gravity * E3
+        rel = taylor.contract("ba,bc->ac", R0, att)  # R0^T R0d
+        skew = rel - np.swapaxes(rel, -1, -2)
+        e_R0 = -0.5 * np.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], axis=-1)
+        W_d = taylor.contract("ab,b->a", rel, w_d[:L])  # R0^T R0d Omega0d
+        W_d_dot = taylor.contract("ab,b->a", rel, taylor.derivative(w_d))
+        M_d = (
+            -k.k_R0 * e_R0
+            - k.k_Omega0 * (W0 - W_d)
+            + taylor.cross(W_d, W_d @ J0.T)
+            + W_d_dot @ J0.T
+        )
+        wrench = np.concatenate([taylor.contract("ba,b->a", R0, F_d), M_d], axis=-1)
+        mu_body = (wrench @ self._allocation_pinv.T).reshape(L, s.n, 3)
+        mu_d = taylor.contract("ab,nb->na", R0, mu_body)
+        return F_d, M_d, mu_d
+
+    def _payload_response(self, mu, R0, W0):
+        """Payload accelerations (ddotx0s), (dotW0s) under link forces ``mu``; jets of equal length.
+
+        Returns ``xdd0 - g e3`` (L, 3) and ``dOmega0/dt`` (L, 3).
+        """
+        s = self.system
+        J0 = s.payload_inertia
+        body = taylor.contract("ba,nb->na", R0, mu)  # R0^T mu_j
+        moment = np.einsum("nab,knb->ka", s.attach_hat, body)
+        W0_dot = (moment - taylor.cross(W0, W0 @ J0.T)) @ self._inertia_inv.T
+        return mu.sum(axis=1) / s.payload_mass, W0_dot
+
+    def desired_link_jets(self, state: SystemState, reference: ReferenceSample, length: int = 3):
+        """``F_d, M_d, mu_id`` and their time derivatives along the closed loop, as jets.
+
+        The payload's own accelerations follow from the link forces in closed form
+        (ddotx0s), (dotW0s), so the Taylor coefficients of the state are built order
+        by order: each pass differentiates ``mu_id`` once more (the Taylor-series
+        method for ODEs). ``length = 3`` gives ``mu_id`` and its first two
+        derivatives, which is what ``omega_id`` and its rate need.
+        """
+        x = [state.x0]
+        v = [state.v0]
+        R = [state.R0]
+        W = [state.Omega0]
+        q_jet = np.stack([state.q, cross(state.omega, state.q)])  # q, dq/dt
+        for L in range(1, length + 1):
+            F_d, M_d, mu_d = self._desired_link_forces(np.array(x), np.array(v), np.array(R), np.array(W), reference)
+            if L == length:
+                return F_d, M_d, mu_d
+            qj = q_jet[:L]
+            mu = taylor.multiply(taylor.dot(qj, mu_d)[..., None], qj)  # (mui)
+            R_jet = np.array(R)
+            W_jet = np.array(W)
+            lin, ang = self._payload_response(mu, R_jet, W_jet)
+            # Next Taylor coefficient of each state: c_{L} = (rate coefficient L-1) / L.
+            x.append(v[L - 1] / L)
+            accel = lin[L - 1] + (self.system.gravity * E3 if L == 1 else 0.0)
+            v.append(accel / L)
+            R.append(taylor.contract("ab,bc->ac", R_jet, hat(W_jet))[L - 1] / L)
+            W.append(ang[L - 1] / L)
+        raise AssertionError("unreachable")
+
+    # -- the control law -----------------------------------------------------------
+
+    def update(self, t: float, state: SystemState, reference: ReferenceSample) -> Commands:
+        """Commands for ``state`` at time ``t`` (s) tracking ``reference`` (sampled at t).
+
+        Raises
+        ------
+        ControlError
+            if the desired thrust of a vehicle vanishes (its attitude is then undefined)
+            or a command is not finite.
+        """
+        s, k = self.system, self.gains
+        m, ml = s.vehicle_mass, self._ml
+        R0, W0 = state.R0, state.Omega0
+        q, omega = state.q, state.omega
+
+        length = 3 if self.feedforward == "closed_loop" else 1
+        F_d_jet, M_d_jet, mu_d_jet = self.desired_link_jets(state, reference, length)
+        F_d, M_d, mu_d = F_d_jet[0], M_d_jet[0], mu_d_jet[0]
+        q_d_jet = -taylor.normalize(mu_d_jet)
+        q_d = q_d_jet[0]
+        mu_along = np.einsum("ij,ij->i", q, mu_d)
+        mu = mu_along[:, None] * q  # (mui)
+
+        # (ai): attachment-point accelerations the link forces mu produce.
+        rel_accel, W0_dot = self._payload_response(mu[None], R0[None], W0[None])
+        a = (
+            rel_accel[0]
+            + cross(W0, cross(W0, s.attach)) @ R0.T
+            + cross(W0_dot[0], s.attach) @ R0.T  # -R0 hat(rho_i) dW0
+        )
+
+        # (uip): parallel component.
+        w2 = np.einsum("ij,ij->i", omega, omega)
+        qa = np.einsum("ij,ij->i", q, a)
+        u_par = mu + (ml * w2 + m * qa)[:, None] * q
+
+        # (uiperp): normal component, with omega_id = q_id x dq_id/dt and its rate.
+        ff = self.link_feedforward(reference) if self.feedforward != "zero" else None
+        if self.feedforward == "closed_loop":
+            q_d_dot = taylor.derivative(q_d_jet)
+            omega_d = cross(q_d, q_d_dot[0])
+            omega_d_dot = cross(q_d, taylor.derivative(q_d_dot)[0])
+        elif self.feedforward == "reference":
+            omega_d, omega_d_dot = ff.omega_d, ff.omega_d_dot
+        else:
+            omega_d = omega_d_dot = np.zeros((s.n, 3))
+        q_dot = cross(omega, q)
+        e_q = cross(q_d, q)
+        q_omega_d = np.einsum("ij,ij->i", q, omega_d)
+        e_omega = omega - omega_d + q_omega_d[:, None] * q  # omega + hat(q)^2 omega_d
+        # hat(q)^2 x = q (q.x) - x
+        proj_dot = np.einsum("ij,ij->i", q, omega_d_dot)[:, None] * q - omega_d_dot
+        inner = -k.k_q * e_q - k.k_omega * e_omega - q_omega_d[:, None] * q_dot - proj_dot
+        u_perp = ml[:, None] * cross(q, inner) + m[:, None] * (a - qa[:, None] * q)
+        u = u_par + u_perp
+
+        # (b3i), R_ic, (fi).
+        attitude = _attitude_from_thrust(u, s.yaw_reference)
+        if ff is not None:
+            # Body rate of R_ic* expressed in the body frame of R_ic (they coincide at convergence).
+            spatial = np.einsum("nab,nb->na", ff.attitude, ff.body_rate)
+            body_rate = np.einsum("nba,nb->na", attitude, spatial)
+        else:
+            body_rate = np.zeros((s.n, 3))
+        thrust_demand = -np.einsum("ij,ij->i", u, state.R[:, :, 2])
+        thrust = np.clip(thrust_demand, 0.0, s.max_thrust)
+        tension_d = -mu_along
+        if not (np.all(np.isfinite(attitude)) and np.all(np.isfinite(body_rate)) and np.all(np.isfinite(thrust))):
+            raise ControlError(f"non-finite command at t={t:.4f} s (state or reference out of range)")
+        return Commands(
+            attitude=attitude,
+            body_rate=body_rate,
+            thrust=thrust,
+            thrust_demand=thrust_demand,
+            thrust_saturated=(thrust_demand < 0.0) | (thrust_demand > s.max_thrust),
+            force=u,
+            F_d=F_d,
+            M_d=M_d,
+            mu_d=mu_d,
+            q_d=q_d,
+            omega_d=omega_d,
+            tension_d=tension_d,
+            tension_not_positive=tension_d <= 0.0,
+        )
+
+
+def _attitude_from_thrust(u: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """``R_c = [b2 x b3, b2, b3]`` with ``b3 = -u/|u|``, ``b2 = b3 x b1 / |b3 x b1|`` (paper, after (b3i))."""
+    norm = np.linalg.norm(u, axis=1)
+    if np.any(norm < 1e-9):
+        raise ControlError("desired thrust vector vanished; the commanded attitude is undefined")
+    b3 = -u / norm[:, None]
+    b2 = cross(b3, b1)
+    b2_norm = np.linalg.norm(b2, axis=1)
+    if np.any(b2_norm < 1e-6):
+        raise ControlError("thrust direction parallel to the yaw reference b1; choose another b1")
+    b2 = b2 / b2_norm[:, None]
+    return np.stack([cross(b2, b3), b2, b3], axis=-1)
+
+
+def _attitude_from_thrust_jet(u: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """Jet version of :func:`_attitude_from_thrust` for a constant ``b1``."""
+    b3 = -taylor.normalize(u)
+    b1_jet = taylor.constant(b1, u.shape[0])
+    b2 = taylor.normalize(taylor.cross(b3, b1_jet))
+    return np.stack([taylor.cross(b2, b3), b2, b3], axis=-1)
