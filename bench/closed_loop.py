@@ -14,6 +14,7 @@ import numpy as np
 
 from gcs.control import Controller, Feedforward
 from gcs.metrics import FlightLog
+from protocol.geometry import cross, project_tangent, so3_exp
 from protocol.state import SystemState
 from protocol.system import System, normalized_from_thrust
 from sitl_plant.autopilot import AttitudeSetpoint, applied_thrust, attitude_moment
@@ -34,6 +35,41 @@ def paper_initial_state(system: System) -> SystemState:
     from protocol.state import resting_state
 
     return resting_state(system.n, x0=(1.0, 4.8, 0.0))
+
+
+def perturbed_start(
+    system: System,
+    trajectory,
+    rng: np.random.Generator,
+    position_m: float = 0.5,
+    attitude_deg: float = 30.0,
+    link_deg: float = 20.0,
+) -> SystemState:
+    """The state on the reference at t = 0, perturbed at random.
+
+    Payload position by up to ``position_m`` per axis; payload and vehicle
+    attitudes by a rotation of up to ``attitude_deg`` about a random axis; each
+    link direction tilted by up to ``link_deg``. Rates are those of the reference.
+    """
+    base = Controller(system).reference_state(trajectory.at(0.0))
+    n = system.n
+
+    def random_rotations(count, max_deg):
+        axis = rng.normal(size=(count, 3))
+        axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+        return so3_exp(axis * np.deg2rad(rng.uniform(0, max_deg, size=(count, 1))))
+
+    tilt_axis = cross(base.q, rng.normal(size=(n, 3)))
+    tilt_axis /= np.linalg.norm(tilt_axis, axis=1, keepdims=True)
+    tilt = so3_exp(tilt_axis * np.deg2rad(rng.uniform(0, link_deg, size=(n, 1))))
+    q = np.einsum("nab,nb->na", tilt, base.q)
+    return base.replace(
+        x0=base.x0 + rng.uniform(-position_m, position_m, size=3),
+        R0=base.R0 @ random_rotations(1, attitude_deg)[0],
+        q=q,
+        omega=project_tangent(q, base.omega),
+        R=base.R @ random_rotations(n, attitude_deg),
+    )
 
 
 def simulate(

@@ -35,7 +35,7 @@ from typing import Literal
 
 import numpy as np
 
-from protocol.geometry import E3, cross, hat
+from protocol.geometry import E3, cross, hat, project_tangent
 from protocol.state import SystemState
 from protocol.system import ControllerGains, System
 
@@ -171,6 +171,15 @@ class Controller:
             body_rate=body_rate,
         )
 
+    def reference_state(self, reference: ReferenceSample) -> SystemState:
+        """The state that tracks ``reference`` exactly at its time: payload on it, links at
+        ``q_id*``, vehicles at ``R_ic*``, every rate matching."""
+        ff = self.link_feedforward(reference)
+        return SystemState(
+            x0=reference.position, v0=reference.velocity, R0=reference.attitude,
+            Omega0=reference.angular_velocity, q=ff.q_d, omega=ff.omega_d, R=ff.attitude, Omega=ff.body_rate,
+        )
+
     # -- desired link forces along the closed-loop flow ----------------------------
 
     def _desired_link_forces(self, x0, v0, R0, W0, reference: ReferenceSample):
@@ -230,7 +239,7 @@ class Controller:
         v = [state.v0]
         R = [state.R0]
         W = [state.Omega0]
-        q_jet = np.stack([state.q, cross(state.omega, state.q)])  # q, dq/dt
+        q_jet = np.stack([state.q, cross(state.omega, state.q)])  # q, dq/dt (parallel part of omega drops out)
         for L in range(1, length + 1):
             F_d, M_d, mu_d = self._desired_link_forces(np.array(x), np.array(v), np.array(R), np.array(W), reference)
             if L == length:
@@ -262,7 +271,9 @@ class Controller:
         s, k = self.system, self.gains
         m, ml = s.vehicle_mass, self._ml
         R0, W0 = state.R0, state.Omega0
-        q, omega = state.q, state.omega
+        q = state.q
+        # Only the part of a measured link rate normal to the link moves it (the plant does the same).
+        omega = project_tangent(q, state.omega)
 
         length = 3 if self.feedforward == "closed_loop" else 1
         F_d_jet, M_d_jet, mu_d_jet = self.desired_link_jets(state, reference, length)

@@ -81,13 +81,17 @@ def so3_log(r: np.ndarray) -> np.ndarray:
     scale = np.where(small, 1.0 + theta**2 / 6.0, theta / np.where(small | near_pi, 1.0, sin_theta))
     phi = scale[..., None] * axis_sin
     if np.any(near_pi):
-        # Near pi, sin(theta) loses the axis; read it from the symmetric part instead.
-        sym = 0.5 * (r + np.swapaxes(r, -1, -2)) - cos_theta[..., None, None] * np.eye(3)
+        # Near pi, sin(theta) loses the axis; read it from the symmetric part,
+        # (R + R^T)/2 - cos(theta) I = (1 - cos(theta)) a a^T, instead.
+        rp = r[near_pi]
+        sym = 0.5 * (rp + np.swapaxes(rp, -1, -2)) - cos_theta[near_pi][:, None, None] * np.eye(3)
         col = np.argmax(np.diagonal(sym, axis1=-2, axis2=-1), axis=-1)
-        axis = np.take_along_axis(sym, col[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
+        axis = sym[np.arange(len(col)), col]
         axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
-        axis = np.where(np.einsum("...i,...i->...", axis, axis_sin)[..., None] < 0, -axis, axis)
-        phi = np.where(near_pi[..., None], theta[..., None] * axis, phi)
+        flip = np.einsum("ij,ij->i", axis, axis_sin[near_pi]) < 0
+        axis[flip] *= -1
+        phi = np.array(phi)
+        phi[near_pi] = theta[near_pi][:, None] * axis
     return phi
 
 
@@ -114,8 +118,7 @@ def orthonormalize(r: np.ndarray) -> np.ndarray:
 
 def attitude_error(r_des: np.ndarray, r: np.ndarray) -> np.ndarray:
     """``e_R = 1/2 vee(R_d^T R - R^T R_d)`` of the paper, in the body frame of ``r``."""
-    m = np.swapaxes(r_des, -1, -2) @ r
-    return vee(m - np.swapaxes(m, -1, -2))
+    return vee(np.swapaxes(r_des, -1, -2) @ r)  # vee() takes the skew part, which supplies the 1/2
 
 
 def rotation_distance(r_des: np.ndarray, r: np.ndarray) -> np.ndarray:

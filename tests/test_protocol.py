@@ -1,0 +1,185 @@
+"""The contract: system descriptions, geometry conventions, state validation."""
+
+import copy
+import tomllib
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from protocol.errors import StateError, SystemConfigError
+from protocol.geometry import (
+    E3, attitude_error, cross, hat, orthonormalize, quaternion_to_rotation, rotation_to_quaternion,
+    so3_dexp_inv, so3_exp, so3_log, vee,
+)
+from protocol.state import resting_state
+from protocol.system import (
+    box_inertia, load_system, normalized_from_thrust, packaged_systems, system_from_dict, thrust_from_normalized,
+)
+
+
+@pytest.fixture()
+def doc():
+    return tomllib.loads((resources.files("protocol.systems") / "lee2014.toml").read_text())
+
+
+def test_lee2014_has_the_papers_values():
+    s = load_system("lee2014")
+    assert "lee2014" in packaged_systems()
+    assert s.n == 3 and s.payload_mass == 1.5
+    np.testing.assert_allclose(s.attach, [[0.5, 0, -0.1], [-0.5, 0.4, -0.1], [-0.5, -0.4, -0.1]])
+    np.testing.assert_allclose(s.payload_inertia, 1.5 / 12 * np.diag([0.68, 1.04, 1.64]))
+    np.testing.assert_allclose(s.vehicle_inertia[2], np.diag([0.0820, 0.0845, 0.1377]))
+    assert np.all(s.vehicle_mass == 0.755) and np.all(s.link_length == 1.0)
+    assert np.linalg.matrix_rank(s.allocation) == 6 and s.allocation.shape == (6, 9)
+
+
+def test_load_from_path(tmp_path, doc):
+    text = (resources.files("protocol.systems") / "lee2014.toml").read_text()
+    path = tmp_path / "mine.toml"
+    path.write_text(text.replace('name = "lee2014"', 'name = "mine"'))
+    assert load_system(path).name == "mine"
+    with pytest.raises(FileNotFoundError, match="no packaged system"):
+        load_system("no-such-system")
+
+
+def _mutate(doc, path, value):
+    d = copy.deepcopy(doc)
+    target = d
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    return d
+
+
+@pytest.mark.parametrize(
+    "path, value, field, message",
+    [
+        (("payload", "mass_kg"), -1.0, "payload.mass_kg", "> 0"),
+        (("payload", "mass_kg"), float("nan"), "payload.mass_kg", "not finite"),
+        (("vehicle_defaults", "link_length_m"), 0.0, "link_length_m", "> 0"),
+        (("vehicle_defaults", "mass_kg"), -0.7, "mass_kg", "> 0"),
+        (("vehicle_defaults", "inertia_kgm2"), [[1, 0.5, 0], [0, 1, 0], [0, 0, 1]], "inertia_kgm2", "symmetric"),
+        (("vehicle_defaults", "inertia_kgm2"), [0.1, -0.1, 0.2], "inertia_kgm2", "positive-definite"),
+        (("vehicle_defaults", "yaw_reference"), [1.0, 1.0, 0.0], "yaw_reference", "unit vector"),
+        (("controller", "k_q"), 0.0, "controller.k_q", "> 0"),
+        (("payload", "box_m"), [1.0, -0.8, 0.2], "payload.box_m", "> 0"),
+    ],
+)
+def test_invalid_systems_name_the_field(doc, path, value, field, message):
+    with pytest.raises(SystemConfigError, match=message) as info:
+        system_from_dict(_mutate(doc, path, value), "test")
+    assert field in str(info.value)
+
+
+def test_too_few_vehicles_rejected(doc):
+    doc["vehicle"] = doc["vehicle"][:2]
+    with pytest.raises(SystemConfigError, match="at least 3"):
+        system_from_dict(doc)
+
+
+def test_collinear_attachments_fail_rank_condition(doc):
+    for i, v in enumerate(doc["vehicle"]):
+        v["attach_m"] = [0.5 * (i - 1), 0.0, 0.0]
+    with pytest.raises(SystemConfigError, match=r"rank\(P\) = 5 < 6"):
+        system_from_dict(doc)
+
+
+def test_duplicate_ids_rejected(doc):
+    doc["vehicle"][2]["id"] = 1
+    with pytest.raises(SystemConfigError, match="duplicate vehicle id"):
+        system_from_dict(doc)
+
+
+def test_missing_field_is_named(doc):
+    del doc["vehicle_defaults"]["max_thrust_n"]
+    with pytest.raises(SystemConfigError, match=r"vehicle\[0\]\.max_thrust_n.*missing"):
+        system_from_dict(doc)
+
+
+def test_removing_vehicles_revalidates():
+    s = load_system("lee2014")
+    with pytest.raises(SystemConfigError, match="at least 3"):
+        s.without_vehicles([0])
+
+
+def test_box_inertia():
+    np.testing.assert_allclose(box_inertia(12.0, (1, 2, 3)), np.diag([13, 10, 5]))
+
+
+def test_hat_vee_cross():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(2, 5, 3))
+    np.testing.assert_allclose(hat(a) @ b[..., None], cross(a, b)[..., None])
+    np.testing.assert_allclose(cross(a, b), np.cross(a, b))
+    np.testing.assert_allclose(vee(hat(a)), a)
+
+
+def test_exp_log_roundtrip_including_small_and_near_pi():
+    rng = np.random.default_rng(1)
+    phis = np.concatenate([rng.normal(size=(20, 3)), 1e-9 * rng.normal(size=(3, 3)),
+                           (np.pi - 1e-6) * np.eye(3), [[0.0, 0.0, 0.0]]])
+    phis = np.array([p if np.linalg.norm(p) <= np.pi else p / np.linalg.norm(p) * (2 * np.pi - np.linalg.norm(p)) * -1
+                     for p in phis])
+    R = so3_exp(phis)
+    np.testing.assert_allclose(np.swapaxes(R, 1, 2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-14)
+    np.testing.assert_allclose(so3_exp(so3_log(R)), R, atol=1e-9)
+
+
+def test_dexp_inv_inverts_the_differential_of_exp():
+    rng = np.random.default_rng(2)
+    phi, w = 0.3 * rng.normal(size=3), rng.normal(size=3)
+    h = 1e-6
+    # d/dt exp(phi(t)) exp(-phi) = hat(w) with phi' = dexp_inv(phi, w), to the truncation order
+    dphi = so3_dexp_inv(phi, w)
+    dR = (so3_exp(phi + h * dphi) - so3_exp(phi - h * dphi)) / (2 * h)
+    np.testing.assert_allclose(vee(dR @ so3_exp(phi).T), w, atol=5e-3 * np.linalg.norm(phi) ** 4 + 1e-8)
+
+
+def test_quaternion_convention_body_frd_to_ned():
+    # 90 degrees of yaw: body x (nose) points east in NED.
+    R = quaternion_to_rotation(np.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)]))
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-15)
+    rng = np.random.default_rng(3)
+    Rs = so3_exp(rng.normal(size=(50, 3)) * 1.5)
+    q = rotation_to_quaternion(Rs)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
+    assert np.all(q[:, 0] >= 0)
+    np.testing.assert_allclose(quaternion_to_rotation(q), Rs, atol=1e-12)
+
+
+def test_orthonormalize_and_attitude_error():
+    rng = np.random.default_rng(4)
+    R = so3_exp(rng.normal(size=3))
+    noisy = R + 1e-6 * rng.normal(size=(3, 3))
+    fixed = orthonormalize(noisy)
+    np.testing.assert_allclose(fixed.T @ fixed, np.eye(3), atol=1e-14)
+    assert np.abs(fixed - R).max() < 1e-5
+    small = 1e-4 * np.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(attitude_error(R, R @ so3_exp(small)), small, rtol=1e-6)
+
+
+def test_thrust_curve_roundtrip_and_limits():
+    s = load_system("lee2014")
+    f = np.array([0.0, 12.0, 39.0])
+    np.testing.assert_allclose(thrust_from_normalized(s, normalized_from_thrust(s, f)), f)
+    np.testing.assert_allclose(normalized_from_thrust(s, np.array([-3.0, 1e6, 20.0])), [0.0, 1.0, 0.5])
+    import dataclasses
+    expo = dataclasses.replace(s, thrust_expo=np.full(3, 0.65))
+    np.testing.assert_allclose(thrust_from_normalized(expo, normalized_from_thrust(expo, f)), f, atol=1e-12)
+    assert normalized_from_thrust(expo, np.array([20.0]))[0] > 0.5  # expo needs more throttle for half thrust
+
+
+def test_state_rejects_bad_input():
+    good = resting_state(3)
+    with pytest.raises(StateError, match="x0.*non-finite"):
+        good.replace(x0=np.array([0.0, np.nan, 0.0]))
+    with pytest.raises(StateError, match="shape"):
+        good.replace(q=np.zeros((2, 3)))
+    with pytest.raises(StateError, match="unit vectors"):
+        good.replace(q=2 * good.q).check_manifold()
+    with pytest.raises(StateError, match="perpendicular"):
+        good.replace(omega=np.tile(E3, (3, 1))).check_manifold()
+    with pytest.raises(StateError, match="rotation"):
+        good.replace(R0=2 * np.eye(3)).check_manifold()
+    good.check_manifold()
