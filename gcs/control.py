@@ -161,13 +161,12 @@ class Controller:
         x = pos[:L, None, :] + np.einsum("kab,nb->kna", att[:L], s.attach) - s.link_length[:, None] * q
         u = s.vehicle_mass[:, None] * taylor.derivative(taylor.derivative(x)) + mu[:2]
         u[0] -= s.vehicle_mass[:, None] * g_e3
-        attitude = _attitude_from_thrust_jet(u, s.yaw_reference)
-        body_rate = taylor.vee_of_skew_product(attitude, taylor.derivative(attitude))[0]
+        attitude, body_rate = _attitude_and_rate_from_thrust(u[0], u[1], s.yaw_reference)
         return LinkFeedforward(
             q_d=q[0],
             omega_d=cross(q[0], q_dot[0]),
             omega_d_dot=cross(q[0], q_ddot[0]),
-            attitude=attitude[0],
+            attitude=attitude,
             body_rate=body_rate,
         )
 
@@ -360,9 +359,22 @@ def _attitude_from_thrust(u: np.ndarray, b1: np.ndarray) -> np.ndarray:
     return np.stack([cross(b2, b3), b2, b3], axis=-1)
 
 
-def _attitude_from_thrust_jet(u: np.ndarray, b1: np.ndarray) -> np.ndarray:
-    """Jet version of :func:`_attitude_from_thrust` for a constant ``b1``."""
-    b3 = -taylor.normalize(u)
-    b1_jet = taylor.constant(b1, u.shape[0])
-    b2 = taylor.normalize(taylor.cross(b3, b1_jet))
-    return np.stack([taylor.cross(b2, b3), b2, b3], axis=-1)
+def _attitude_and_rate_from_thrust(u: np.ndarray, u_dot: np.ndarray, b1: np.ndarray):
+    """``R_c`` of :func:`_attitude_from_thrust` and its body rate ``vee(R_c^T dR_c/dt)`` for a constant ``b1``.
+
+    With ``R_c = [c1, c2, b3]``: ``db3/dt = -(I - b3 b3^T) du/dt / |u|``, and the
+    body rate is ``(-c2 . db3, c1 . db3, -c1 . (db3 x b1) / |b3 x b1|)``.
+    """
+    attitude = _attitude_from_thrust(u, b1)
+    c1, c2, b3 = attitude[:, :, 0], attitude[:, :, 1], attitude[:, :, 2]
+    b3_dot = -project_tangent(b3, u_dot) / np.linalg.norm(u, axis=1)[:, None]
+    lever = np.linalg.norm(cross(b3, b1), axis=1)
+    rate = np.stack(
+        [
+            -np.einsum("ij,ij->i", c2, b3_dot),
+            np.einsum("ij,ij->i", c1, b3_dot),
+            -np.einsum("ij,ij->i", c1, cross(b3_dot, b1)) / lever,
+        ],
+        axis=-1,
+    )
+    return attitude, rate

@@ -19,6 +19,7 @@ from math import factorial
 import numpy as np
 
 from protocol.geometry import LEVI_CIVITA
+from protocol.geometry import cross as geometry_cross
 
 
 @lru_cache(maxsize=None)
@@ -62,20 +63,42 @@ def contract(spec: str, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Example: ``contract("ab,nb->na", R, v)`` is the jet of ``R v_n`` for each n.
     """
     length = min(a.shape[0], b.shape[0])
+    if length == 1:  # plain values: a two-operand einsum is several times cheaper
+        return np.einsum(_value_spec(spec), a[:1], b[:1])
+    # Outer product of the coefficients, then the sums along anti-diagonals as one matmul:
+    # cheaper than a three-operand einsum with the convolution tensor.
+    outer = np.einsum(_outer_spec(spec), a[:length], b[:length])
+    flat = _convolution(length).reshape(length, length * length) @ outer.reshape(length * length, -1)
+    return flat.reshape((length,) + outer.shape[2:])
+
+
+@lru_cache(maxsize=None)
+def _value_spec(spec: str) -> str:
     inputs, output = spec.split("->")
     sa, sb = inputs.split(",")
-    return np.einsum(f"zxy,x{sa},y{sb}->z{output}", _convolution(length), a[:length], b[:length])
+    return f"z{sa},z{sb}->z{output}"
+
+
+@lru_cache(maxsize=None)
+def _outer_spec(spec: str) -> str:
+    inputs, output = spec.split("->")
+    sa, sb = inputs.split(",")
+    return f"x{sa},y{sb}->xy{output}"
 
 
 def multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Elementwise product of two jets (numpy broadcasting on the trailing axes)."""
     length = min(a.shape[0], b.shape[0])
+    if length == 1:
+        return a[:1] * b[:1]
     return np.einsum("zxy,x...,y...->z...", _convolution(length), a[:length], b[:length])
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product of two 3-vector jets (last axis), broadcasting the axes between."""
     length = min(a.shape[0], b.shape[0])
+    if length == 1:
+        return geometry_cross(a[:1], b[:1])
     return np.einsum(
         "zxy,ijk,x...j,y...k->z...i", _convolution(length), LEVI_CIVITA, a[:length], b[:length], optimize=False
     )
@@ -86,6 +109,11 @@ def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return contract("...i,...i->...", a, b)
 
 
+@lru_cache(maxsize=None)
+def _power_weights(length: int, p: float) -> tuple:
+    return tuple(((p + 1.0) * np.arange(1, k + 1) - k) / k for k in range(length))
+
+
 def power(a: np.ndarray, p: float) -> np.ndarray:
     """Jet of ``a**p`` for a positive scalar jet ``a`` (any trailing shape).
 
@@ -94,11 +122,15 @@ def power(a: np.ndarray, p: float) -> np.ndarray:
     """
     out = np.empty_like(a)
     out[0] = a[0] ** p
+    if a.shape[0] == 1:
+        return out
     inv_a0 = 1.0 / a[0]
+    weights = _power_weights(a.shape[0], p)
     for k in range(1, a.shape[0]):
-        j = np.arange(1, k + 1, dtype=float)
-        weights = ((p + 1.0) * j - k) / k
-        out[k] = inv_a0 * np.einsum("j,j...->...", weights, a[1:k + 1] * out[k - 1::-1][: k])
+        acc = weights[k][0] * a[1] * out[k - 1]
+        for j in range(2, k + 1):
+            acc += weights[k][j - 1] * a[j] * out[k - j]
+        out[k] = inv_a0 * acc
     return out
 
 
