@@ -32,18 +32,98 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     show = sub.add_parser("system", help="validate and describe a system description")
     show.add_argument("name", nargs="?", default="lee2014", help=f"packaged name {packaged_systems()} or a TOML path")
+
+    fly_p = sub.add_parser("fly", help="fly a running plant (or real vehicles) over MAVLink + Zenoh")
+    _common(fly_p)
+    fly_p.add_argument("--trajectory", default="figure8", choices=["figure8", "hover"])
+    fly_p.add_argument("--bind", default="127.0.0.1:14550", help="local UDP address for the vehicles (default %(default)s)")
+    fly_p.add_argument("--zenoh-connect", action="append", default=None, help="Zenoh endpoint of the plant (default tcp/127.0.0.1:7447)")
+    fly_p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
+    fly_p.add_argument("--zenoh-prefix", default="payload_sitl")
+    fly_p.add_argument("--control-rate", type=float, default=200.0, help="Hz (default 200)")
+    fly_p.add_argument("--connect-timeout", type=float, default=15.0, help="s to wait for vehicles and states")
+    fly_p.add_argument("--tlog", default=None, help="write every MAVLink packet to this tlog")
+    fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
+
+    demo = sub.add_parser("demo", help="start sitl-plant, fly the figure-eight, write a run folder")
+    _common(demo)
+    demo.add_argument("--lockstep", action="store_true", help="plant advances only when setpoints arrive (deterministic)")
+    demo.add_argument("--out", default=None, help="run folder (default runs/<date-time>)")
+    demo.add_argument("--no-plots", action="store_true")
     return parser
 
 
+def _common(p):
+    p.add_argument("--system", default="lee2014", help="packaged system name or TOML path (default lee2014)")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds of trajectory (default 20)")
+    p.add_argument("--feedforward", default="closed_loop", choices=["closed_loop", "reference", "zero"],
+                   help="how the derivatives of q_id are obtained (default closed_loop)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    p.add_argument("-v", "--verbose", action="store_true")
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    return (host or "127.0.0.1", int(port))
+
+
 def main(argv=None) -> int:
+    import logging
+
     args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
+                        format="gcs: %(message)s")
+    try:
+        system = load_system(args.system if args.command != "system" else args.name)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 2
     if args.command == "system":
-        try:
-            print(describe_system(load_system(args.name)))
-        except (ValueError, FileNotFoundError) as exc:
-            print(f"gcs: {exc}", file=sys.stderr)
-            return 2
-    return 0
+        print(describe_system(system))
+        return 0
+    from .loop import ConnectionTimeout
+    from .vehicles import VehicleError
+
+    try:
+        if args.command == "fly":
+            return _fly(args, system)
+        return _demo(args, system)
+    except (ConnectionTimeout, VehicleError) as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 1
+
+
+def _fly(args, system) -> int:
+    from .loop import FlyConfig, fly
+
+    result = fly(FlyConfig(
+        system=system, trajectory=args.trajectory, duration_s=args.duration, control_rate_hz=args.control_rate,
+        bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
+        zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
+        feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet,
+    ))
+    if args.log_npz and result.log is not None:
+        result.log.save_npz(args.log_npz)
+    print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
+          f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
+    return 0 if result.outcome == "landed" else 1
+
+
+def _demo(args, system) -> int:
+    import time
+    from pathlib import Path
+
+    from .demo import DemoConfig, format_summary, run_demo
+
+    out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    print(f"gcs demo: {system.name}, {args.duration:g} s figure-eight, "
+          f"{'lockstep' if args.lockstep else 'real time'}, run folder {out}")
+    summary = run_demo(DemoConfig(system=system, system_name=args.system, duration_s=args.duration,
+                                  lockstep=args.lockstep, out=out, plots=not args.no_plots,
+                                  feedforward=args.feedforward, progress=not args.quiet))
+    print(format_summary(summary))
+    print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', figures' if not args.no_plots else ''})")
+    return 0 if summary["outcome"] == "landed" else 1
 
 
 if __name__ == "__main__":

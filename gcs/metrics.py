@@ -29,20 +29,20 @@ class FlightLog:
     R: np.ndarray
     R_des: np.ndarray
     thrust: np.ndarray
-    moment: np.ndarray
+    moment: np.ndarray | None  # None where the logger cannot know it (a ground station)
     tension: np.ndarray
 
     def save_npz(self, path: str | Path) -> None:
-        np.savez_compressed(path, **{f.name: getattr(self, f.name) for f in fields(self)})
+        np.savez_compressed(path, **{f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None})
 
     @classmethod
     def load_npz(cls, path: str | Path) -> "FlightLog":
         with np.load(path) as data:
-            return cls(**{f.name: data[f.name] for f in fields(cls)})
+            return cls(**{f.name: data[f.name] if f.name in data else None for f in fields(cls)})
 
     @classmethod
     def from_rows(cls, rows: list[dict]) -> "FlightLog":
-        return cls(**{f.name: np.array([r[f.name] for r in rows]) for f in fields(cls)})
+        return cls(**{f.name: None if rows[0][f.name] is None else np.array([r[f.name] for r in rows]) for f in fields(cls)})
 
 
 @dataclass(frozen=True, slots=True)

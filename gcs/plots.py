@@ -71,7 +71,8 @@ def plot_errors(system: System, log: FlightLog, path: str | Path) -> Path:
     ax = axes[2, 1]
     for i in range(system.n):
         ax.plot(t, log.thrust[:, i], color=_colour(i), label=f"$f_{i + 1}$ (N)")
-        ax.plot(t, np.linalg.norm(log.moment[:, i], axis=1), color=_colour(i), ls=":", label=f"$|M_{i + 1}|$ (N m)")
+        if log.moment is not None:
+            ax.plot(t, np.linalg.norm(log.moment[:, i], axis=1), color=_colour(i), ls=":", label=f"$|M_{i + 1}|$ (N m)")
     ax.set(title="(f) vehicle thrust $f_i$ and moment $|M_i|$", xlabel="t (s)")
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()

@@ -167,3 +167,97 @@ class PointToPoint:
 def figure_eight(**kwargs) -> FigureEight:
     """The paper's figure-eight reference (keyword arguments override its parameters)."""
     return FigureEight(**kwargs)
+
+
+@dataclass(frozen=True, slots=True)
+class Then:
+    """``first`` until ``switch_s``, ``second`` after (both sampled at the same absolute time)."""
+
+    first: object
+    second: object
+    switch_s: float
+
+    def at(self, t: float) -> ReferenceSample:
+        return self.first.at(t) if t < self.switch_s else self.second.at(t)
+
+
+def yaw_of(attitude: np.ndarray) -> float:
+    """Heading (rad, about e3 down) of a body-to-NED rotation."""
+    return float(np.arctan2(attitude[1, 0], attitude[0, 0]))
+
+
+def named(name: str, **kwargs):
+    """Trajectory by command-line name: ``figure8``, ``hover``."""
+    if name in ("figure8", "figure-eight", "figure_eight"):
+        return FigureEight(**kwargs)
+    if name == "hover":
+        return Hover(**kwargs)
+    raise ValueError(f"unknown trajectory {name!r}: use figure8 or hover")
+
+
+def _hermite_to_rest(start_derivs: np.ndarray, end_value: np.ndarray, duration: float) -> np.ndarray:
+    """Coefficients (10, d) in tau = (t - t0)/duration of the degree-9 polynomial that starts with the
+    given value and first four time derivatives ``start_derivs`` (5, d) and ends at ``end_value`` at rest."""
+    rows, rhs = [], []
+    for k in range(5):  # p^(k)(0) = start^(k) * duration^k
+        rows.append([factorial(j) / factorial(j - k) * 0.0**(j - k) if j >= k else 0.0 for j in range(10)])
+        rhs.append(start_derivs[k] * duration**k)
+    for k in range(5):  # p(1) = end, p^(k)(1) = 0 for k >= 1
+        rows.append([factorial(j) / factorial(j - k) if j >= k else 0.0 for j in range(10)])
+        rhs.append(end_value if k == 0 else np.zeros_like(end_value))
+    return np.linalg.solve(np.array(rows), np.array(rhs))
+
+
+@dataclass(frozen=True)
+class ReturnToRest:
+    """From a reference sample in motion back to ``end`` (NED, m) at rest, in ``duration_s``.
+
+    Position and heading are degree-9 polynomials that match the sample's value
+    and first four derivatives at ``start.t`` (no jump in velocity, acceleration,
+    jerk or snap) and arrive with all of them zero. The attitude is pure heading
+    (level payload), as in the paper's reference. After the move it holds ``end``.
+    """
+
+    start: ReferenceSample
+    end: tuple
+    duration_s: float
+
+    def __post_init__(self):
+        pos = taylor.values(self.start.position_jet)[:5]
+        w = taylor.values(self.start.angular_velocity_jet)[:4, 2]  # heading rate and its derivatives
+        yaw0 = yaw_of(self.start.attitude)
+        object.__setattr__(self, "_pos", _hermite_to_rest(pos, np.asarray(self.end, dtype=float), self.duration_s))
+        yaw_end = yaw0 + w[0] * self.duration_s / 2.0  # coast a little in heading, then stop
+        object.__setattr__(self, "_yaw", _hermite_to_rest(np.concatenate([[yaw0], w])[:, None], np.array([yaw_end]),
+                                                          self.duration_s))
+
+    def at(self, t: float) -> ReferenceSample:
+        tau = min(max((t - self.start.t) / self.duration_s, 0.0), 1.0)
+        coeffs = np.zeros((JET_ORDER + 1, 10))
+        for order in range(JET_ORDER + 1):
+            j = np.arange(order, 10)
+            falling = np.array([factorial(x) / factorial(x - order) for x in j])
+            coeffs[order, j] = falling * tau ** (j - order) / factorial(order) / self.duration_s**order
+        if tau >= 1.0:
+            coeffs[1:] = 0.0
+        pos = coeffs @ self._pos  # Taylor coefficients of position
+        yaw = (coeffs @ self._yaw)[:, 0]
+        # R0d = Rz(yaw(t)) as a jet: cos and sin of a jet by their Taylor recurrences.
+        c, s_ = _cos_sin_jet(yaw)
+        zero = np.zeros_like(c)
+        one = taylor.constant(1.0, len(c))
+        att = np.stack([np.stack([c, -s_, zero], -1), np.stack([s_, c, zero], -1), np.stack([zero, zero, one], -1)], -2)
+        return _sample(t, pos, att[:JET_ORDER])
+
+
+def _cos_sin_jet(a: np.ndarray):
+    """Jets of cos(a), sin(a) for a scalar jet a: s' = c a', c' = -s a'."""
+    L = len(a)
+    c, s_ = np.zeros(L), np.zeros(L)
+    c[0], s_[0] = np.cos(a[0]), np.sin(a[0])
+    da = np.arange(1, L) * a[1:]  # coefficients of a'
+    for k in range(1, L):
+        # k c_k = -sum_{j<k} s_j (a')_{k-1-j},  k s_k = sum_{j<k} c_j (a')_{k-1-j}
+        c[k] = -np.dot(s_[:k], da[k - 1::-1][:k]) / k
+        s_[k] = np.dot(c[:k], da[k - 1::-1][:k]) / k
+    return c, s_

@@ -1,24 +1,86 @@
-"""``sitl-plant`` command line (the MAVLink/Zenoh server arrives with issue 3)."""
+"""``sitl-plant``: run the simulated vehicles, payload and links (see README.md for defaults)."""
 
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
+
+from protocol.mavlink_link import DEFAULT_GCS_PORT
+from protocol.state import resting_state
 from protocol.system import load_system
+from protocol import zenoh_link
+
+from .server import PlantConfig, run
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    return (host or "127.0.0.1", int(port))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sitl-plant", description=__doc__)
+    p.add_argument("--system", default="lee2014", help="packaged system name or TOML path (default lee2014)")
+    p.add_argument("--gcs", default=f"127.0.0.1:{DEFAULT_GCS_PORT}", type=_address,
+                   help="where vehicles send telemetry until a ground station talks to them (default %(default)s)")
+    p.add_argument("--vehicle-ports", default=None,
+                   help="comma-separated UDP ports of the vehicles, 0 = any free port (default 14560, 14570, ...)")
+    p.add_argument("--physics-rate", type=float, default=1000.0, help="Hz (default 1000)")
+    p.add_argument("--telemetry-rate", type=float, default=200.0, help="Hz of attitude/position/Zenoh streams (default 200)")
+    p.add_argument("--initial-position", type=float, nargs=3, default=(1.0, 4.8, 0.0), metavar=("N", "E", "D"),
+                   help="payload start, m NED (default the paper's 1 4.8 0); links vertical, everything at rest")
+    p.add_argument("--ground", type=float, default=None, help="NED z of the ground plane, m (default 0.2 below the start)")
+    p.add_argument("--setpoint-timeout", type=float, default=1.0, help="s without a valid setpoint before the failsafe")
+    p.add_argument("--lockstep", action="store_true", help="advance one control period per set of setpoints")
+    p.add_argument("--lockstep-timeout", type=float, default=0.5, help="s to wait for setpoints in lockstep")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time factor without --lockstep (default 1)")
+    p.add_argument("--zenoh-listen", action="append", default=None, help=f"Zenoh endpoint to listen on (default {zenoh_link.DEFAULT_ENDPOINT})")
+    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file (replaces the defaults)")
+    p.add_argument("--zenoh-prefix", default=zenoh_link.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
+    p.add_argument("--stats-file", default=None, help="write counters and latency statistics here on exit (JSON)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="sitl-plant", description="Simulated payload, links and quadrotors")
-    parser.add_argument("--system", default="lee2014", help="packaged system name or TOML path")
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="sitl-plant: %(message)s")
     try:
         system = load_system(args.system)
     except (ValueError, FileNotFoundError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
-    print(f"system {system.name} with {system.n} vehicles is valid")
-    return 0
+    ports = None
+    if args.vehicle_ports:
+        ports = tuple(int(p) for p in args.vehicle_ports.split(","))
+        if len(ports) != system.n:
+            print(f"sitl-plant: --vehicle-ports lists {len(ports)} ports for {system.n} vehicles", file=sys.stderr)
+            return 2
+    config = PlantConfig(
+        system=system,
+        initial_state=resting_state(system.n, x0=tuple(args.initial_position)),
+        physics_rate_hz=args.physics_rate,
+        telemetry_rate_hz=args.telemetry_rate,
+        gcs_address=args.gcs,
+        vehicle_ports=ports,
+        zenoh_listen=tuple(args.zenoh_listen) if args.zenoh_listen is not None else
+        (() if (args.zenoh_connect or args.zenoh_config) else (zenoh_link.DEFAULT_ENDPOINT,)),
+        zenoh_connect=tuple(args.zenoh_connect),
+        zenoh_config_file=args.zenoh_config,
+        zenoh_prefix=args.zenoh_prefix,
+        lockstep=args.lockstep,
+        lockstep_timeout_s=args.lockstep_timeout,
+        speed=args.speed,
+        setpoint_timeout_s=args.setpoint_timeout,
+        ground_down_m=args.ground,
+        stats_file=args.stats_file,
+        duration_s=args.duration,
+    )
+    return run(config)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,150 @@
+"""``gcs demo``: start ``sitl-plant`` as a child process, fly the figure-eight, write a run folder.
+
+The run folder holds ``summary.json`` (tracking errors over the last 10 s of the
+trajectory, setpoint counts, loop latency), ``states.npz`` (the ground
+station's view of the flight), ``telemetry.tlog`` (every MAVLink packet both
+ways) and the figures of the paper's Fig. 2 and Fig. 3.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from protocol.system import System
+
+from .loop import FlyConfig, fly
+from .metrics import tracking_errors
+
+
+@dataclass
+class DemoConfig:
+    system: System
+    system_name: str = "lee2014"
+    duration_s: float = 20.0
+    lockstep: bool = False
+    out: Path = Path("runs/demo")
+    plots: bool = True
+    gcs_port: int = 0              # 0: a free port (the demo is self-contained); 14550 is the convention
+    zenoh_endpoint: str | None = None
+    feedforward: str = "closed_loop"
+    plant_args: tuple = ()
+    progress: bool = True
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def run_demo(config: DemoConfig) -> dict:
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gcs_port = config.gcs_port or free_udp_port()
+    endpoint = config.zenoh_endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
+    stats_file = out / "plant_stats.json"
+    ports = ",".join(str(free_udp_port()) for _ in range(config.system.n))
+    cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", config.system_name, "--gcs", f"127.0.0.1:{gcs_port}",
+           "--vehicle-ports", ports, "--zenoh-listen", endpoint, "--stats-file", str(stats_file), *config.plant_args]
+    if config.lockstep:
+        cmd.append("--lockstep")
+    plant_log = open(out / "plant.log", "w")
+    plant = subprocess.Popen(cmd, stdout=plant_log, stderr=subprocess.STDOUT)
+    try:
+        fly_config = FlyConfig(
+            system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", gcs_port),
+            zenoh_connect=(endpoint,), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
+            progress=config.progress,
+        )
+        result = fly(fly_config)
+    finally:
+        if plant.poll() is None:
+            plant.send_signal(signal.SIGINT)
+            try:
+                plant.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                plant.kill()
+                plant.wait()
+        plant_log.close()
+    plant_stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
+    summary = summarize(config, result, plant_stats)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if result.log is not None:
+        result.log.save_npz(out / "states.npz")
+        if config.plots:
+            from .plots import plot_errors, plot_views
+
+            plot_errors(config.system, result.log, out / "fig3_errors.png")
+            plot_views(config.system, result.log, out / "fig2_views.png")
+    return summary
+
+
+def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
+    summary = {"outcome": result.outcome, "lockstep": config.lockstep, "duration_s": config.duration_s}
+    if result.log is not None and result.log.t[-1] >= config.duration_s - 1e-6:
+        start = max(0.0, config.duration_s - 10.0)
+        e = tracking_errors(result.log, start, config.duration_s)
+        summary.update({k: v for k, v in e.as_dict().items()})
+    vehicles = plant_stats.get("vehicles", [])
+    summary.update({
+        "setpoints_sent": result.setpoints_sent,
+        "setpoints_received": sum(v["setpoints_accepted"] for v in vehicles) + sum(
+            sum(v["setpoints_rejected"].values()) for v in vehicles),
+        "setpoints_accepted": sum(v["setpoints_accepted"] for v in vehicles),
+        "setpoints_rejected": sum(sum(v["setpoints_rejected"].values()) for v in vehicles),
+        "loop_latency_ms": plant_stats.get("latency_ms"),
+        "control_cycles": result.cycles,
+        "missed_control_periods": plant_stats.get("ticks_without_setpoint"),
+        "missed_payload_samples": result.missed_samples,
+        "plant_overruns": plant_stats.get("overruns"),
+        "lockstep_timeouts": plant_stats.get("lockstep_timeouts"),
+        "thrust_saturated_cycles": result.saturated_cycles,
+        "slack_command_cycles": result.slack_command_cycles,
+        "slack_events": plant_stats.get("slack_events"),
+        "control_errors": result.control_errors,
+        "bad_zenoh_samples": result.bad_zenoh_samples,
+        "bad_datagrams": result.bad_datagrams,
+        "compute_ms": result.compute_ms,
+        "plant_outcome": plant_stats.get("outcome"),
+    })
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lat = summary.get("loop_latency_ms") or {}
+    rows = [
+        ("outcome", summary["outcome"]),
+        ("payload position RMS (last 10 s)", _fmt(summary.get("payload_position_rms_m"), "m")),
+        ("max payload attitude error Psi_0", _fmt(summary.get("payload_attitude_error_max"))),
+        ("max link direction error Psi_q", _fmt(summary.get("link_direction_error_max"))),
+        ("max vehicle attitude error Psi_i", _fmt(summary.get("vehicle_attitude_error_max"))),
+        ("min tension", _fmt(summary.get("min_tension_n"), "N")),
+        ("setpoints sent / accepted / rejected", f"{summary['setpoints_sent']} / {summary['setpoints_accepted']} / {summary['setpoints_rejected']}"),
+        ("loop latency p50 / p99 / max", f"{_fmt(lat.get('p50'), 'ms')} / {_fmt(lat.get('p99'), 'ms')} / {_fmt(lat.get('max'), 'ms')}"),
+        ("missed control periods", summary.get("missed_control_periods")),
+        ("controller compute p50 / p99", f"{summary['compute_ms']['p50']:.2f} / {summary['compute_ms']['p99']:.2f} ms"),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
+
+
+def _fmt(value, unit=""):
+    if value is None:
+        return "n/a"
+    return f"{value:.3g} {unit}".rstrip()

@@ -1,0 +1,178 @@
+"""The ground station's MAVLink side: one UDP socket for all vehicles, told apart by system id.
+
+Works the same against the simulated plant, ArduPilot SITL or real autopilots:
+vehicles are found by their HEARTBEATs (any address), every command is a
+COMMAND_LONG with ``target_system`` set, retried until its COMMAND_ACK.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.mavlink_link import (
+    GCS_COMPONENT_ID, GCS_SYSTEM_ID, GUIDED_NOGPS, TlogWriter, UdpEndpoint, attitude_from_message, attitude_target,
+    command_long, gcs_heartbeat, mavlink,
+)
+
+log = logging.getLogger("gcs")
+
+RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed", 5: "in progress"}
+
+
+class VehicleError(RuntimeError):
+    """A vehicle did not do what it was asked (no answer, or a refusal); says which and what."""
+
+
+@dataclass
+class VehicleTelemetry:
+    """What the ground station knows of one vehicle, newest first."""
+
+    system_id: int
+    address: tuple | None = None
+    last_heartbeat_ns: int = 0
+    armed: bool = False
+    custom_mode: int = -1
+    attitude: np.ndarray | None = None  # (3, 3) body FRD to NED
+    body_rate: np.ndarray | None = None  # (3,) rad/s
+    attitude_time_ms: int = -1
+    attitude_arrival_ns: int = 0
+    position: np.ndarray | None = None  # (3,) m NED
+    velocity: np.ndarray | None = None
+    acks: dict = field(default_factory=dict)  # command id -> (result, arrival ns)
+    params: dict = field(default_factory=dict)
+    statustext: list = field(default_factory=list)
+    stale_samples: int = 0  # telemetry older than what we had, dropped
+
+
+class VehicleLinks:
+    """All vehicles of a system behind one local UDP socket (the GCS port, 14550 by default)."""
+
+    def __init__(self, vehicle_ids, bind=("127.0.0.1", 14550), tlog: TlogWriter | None = None):
+        self.endpoint = UdpEndpoint(bind, GCS_SYSTEM_ID, GCS_COMPONENT_ID, tlog)
+        self.vehicles = {int(v): VehicleTelemetry(int(v)) for v in vehicle_ids}
+        self.unknown_sources = 0
+        self.setpoints_sent = 0
+        self._next_heartbeat = 0.0
+
+    def fileno(self) -> int:
+        return self.endpoint.fileno()
+
+    # -- receiving -------------------------------------------------------------------
+
+    def service(self) -> int:
+        """Read everything waiting, send our heartbeat when due; returns the number of messages."""
+        now = time.monotonic()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            for v in self.vehicles.values():
+                if v.address is not None:
+                    self.endpoint.send(gcs_heartbeat(), v.address)
+        received = self.endpoint.receive()
+        for rx in received:
+            self._handle(rx)
+        return len(received)
+
+    def _handle(self, rx):
+        msg = rx.message
+        v = self.vehicles.get(msg.get_srcSystem())
+        if v is None:
+            self.unknown_sources += 1
+            return
+        v.address = rx.address
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.type == mavlink.MAV_TYPE_GCS:
+                return
+            v.last_heartbeat_ns = rx.arrival_ns
+            v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            v.custom_mode = int(msg.custom_mode)
+        elif kind == "ATTITUDE_QUATERNION":
+            if msg.time_boot_ms <= v.attitude_time_ms:
+                v.stale_samples += 1
+                return
+            attitude, rate = attitude_from_message(msg)
+            if not (np.all(np.isfinite(attitude)) and np.all(np.isfinite(rate))):
+                v.stale_samples += 1
+                return
+            v.attitude, v.body_rate = attitude, rate
+            v.attitude_time_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
+        elif kind == "LOCAL_POSITION_NED":
+            v.position = np.array([msg.x, msg.y, msg.z])
+            v.velocity = np.array([msg.vx, msg.vy, msg.vz])
+        elif kind == "COMMAND_ACK":
+            v.acks[int(msg.command)] = (int(msg.result), rx.arrival_ns)
+        elif kind == "PARAM_VALUE":
+            v.params[msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id] = msg.param_value
+        elif kind == "STATUSTEXT":
+            text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            v.statustext.append(text)
+            log.info("vehicle %d: %s", v.system_id, text)
+
+    # -- commands --------------------------------------------------------------------
+
+    def missing_heartbeats(self, max_age_s: float = 3.0) -> list[int]:
+        now = time.monotonic_ns()
+        return [vid for vid, v in self.vehicles.items() if v.address is None or now - v.last_heartbeat_ns > max_age_s * 1e9]
+
+    def command(self, system_id: int, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int:
+        """Send COMMAND_LONG until acknowledged; returns the MAV_RESULT. Raises VehicleError without an answer."""
+        v = self.vehicles[system_id]
+        if v.address is None:
+            raise VehicleError(f"vehicle {system_id}: no heartbeat yet, cannot send command {command}")
+        for attempt in range(retries + 1):
+            sent = time.monotonic_ns()
+            self.endpoint.send(command_long(system_id, command, *params, confirmation=attempt), v.address)
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                self.service()
+                ack = v.acks.get(command)
+                if ack is not None and ack[1] >= sent:
+                    return ack[0]
+                time.sleep(0.002)
+        raise VehicleError(f"vehicle {system_id}: no COMMAND_ACK for command {command} after {retries + 1} tries")
+
+    def require(self, system_id: int, command: int, *params: float, what: str) -> None:
+        result = self.command(system_id, command, *params)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise VehicleError(f"vehicle {system_id} refused to {what}: {RESULT_NAMES.get(result, result)}")
+
+    def set_message_interval(self, system_id: int, message_id: int, rate_hz: float) -> None:
+        self.require(system_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz,
+                     what=f"stream message {message_id} at {rate_hz} Hz")
+
+    def set_guided_nogps(self, system_id: int) -> None:
+        self.require(system_id, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED_NOGPS,
+                     what="enter GUIDED_NOGPS")
+
+    def arm(self, system_id: int, arm: bool = True) -> None:
+        self.require(system_id, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
+                     what="arm" if arm else "disarm")
+
+    def set_param(self, system_id: int, name: str, value: float, timeout_s: float = 1.0) -> bool:
+        """PARAM_SET and wait for the PARAM_VALUE echo; False if the vehicle did not confirm."""
+        v = self.vehicles[system_id]
+        v.params.pop(name, None)
+        msg = mavlink.MAVLink_param_set_message(system_id, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+        self.endpoint.send(msg, v.address)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.service()
+            if name in v.params:
+                return math.isclose(v.params[name], value)
+            time.sleep(0.002)
+        return False
+
+    # -- setpoints -------------------------------------------------------------------
+
+    def send_attitude_target(self, system_id: int, time_boot_ms: int, attitude, body_rate, throttle) -> None:
+        v = self.vehicles[system_id]
+        self.endpoint.send(attitude_target(time_boot_ms, system_id, attitude, body_rate, throttle), v.address)
+        self.setpoints_sent += 1
+
+    def close(self):
+        self.endpoint.close()

@@ -1,0 +1,201 @@
+"""MAVLink 2 over UDP: endpoints, message builders and tlog files shared by both sides.
+
+Uses pymavlink's generated ArduPilot dialect (a superset of common) directly,
+not ``mavutil``: one encoder per endpoint, and every datagram parsed on its own,
+so a malformed datagram is counted and dropped without corrupting the next.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from .geometry import quaternion_to_rotation, rotation_to_quaternion
+
+# ArduPilot Copter custom modes used here (ArduCopter/mode.h).
+COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "GUIDED_NOGPS": 20}
+GUIDED_NOGPS = COPTER_MODES["GUIDED_NOGPS"]
+
+# SET_ATTITUDE_TARGET type_mask bits.
+IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
+IGNORE_THROTTLE, IGNORE_ATTITUDE = 64, 128
+ALL_RATES = IGNORE_ROLL_RATE | IGNORE_PITCH_RATE | IGNORE_YAW_RATE
+
+GCS_SYSTEM_ID = 255
+GCS_COMPONENT_ID = 190  # MAV_COMP_ID_MISSIONPLANNER, what ground stations use
+AUTOPILOT_COMPONENT_ID = 1
+DEFAULT_GCS_PORT = 14550
+FORCE_ARM_MAGIC = 21196
+
+QUATERNION_UNIT_TOLERANCE = 1e-3  # ArduPilot drops attitude targets outside this
+
+
+def new_encoder(system_id: int, component_id: int) -> mavlink.MAVLink:
+    """A MAVLink 2 encoder that sends as ``system_id``/``component_id``."""
+    return mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+
+
+@dataclass
+class ReceivedMessage:
+    """A decoded message, where it came from and when it arrived (monotonic ns)."""
+
+    message: object
+    address: tuple
+    arrival_ns: int
+    raw: bytes
+
+
+@dataclass
+class EndpointCounters:
+    datagrams: int = 0
+    messages: int = 0
+    bad_datagrams: int = 0  # datagrams with no valid packet (bad CRC, garbage, truncated)
+    send_errors: int = 0
+
+
+class UdpEndpoint:
+    """One non-blocking UDP socket speaking MAVLink 2.
+
+    ``receive()`` drains the socket; each datagram is decoded on its own. Every
+    packet sent or received can be copied to a :class:`TlogWriter`.
+    """
+
+    def __init__(self, bind: tuple[str, int], system_id: int, component_id: int, tlog: "TlogWriter | None" = None):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.encoder = new_encoder(system_id, component_id)
+        self._parser = mavlink.MAVLink(None)
+        self._parser.robust_parsing = True
+        self.counters = EndpointCounters()
+        self.tlog = tlog
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.sock.getsockname()
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def send(self, message, address: tuple[str, int]) -> bytes:
+        data = message.pack(self.encoder)
+        try:
+            self.sock.sendto(data, address)
+        except OSError:
+            self.counters.send_errors += 1
+        if self.tlog is not None:
+            self.tlog.write(data)
+        return data
+
+    def decode(self, data: bytes, address, arrival_ns: int) -> list[ReceivedMessage]:
+        """Decode one datagram; invalid content is counted and yields nothing."""
+        self.counters.datagrams += 1
+        parser = self._parser
+        parser.buf = bytearray()
+        parser.buf_index = 0
+        try:
+            decoded = parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input even in robust mode
+            decoded = []
+        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
+        if not good:
+            self.counters.bad_datagrams += 1
+            return []
+        self.counters.messages += len(good)
+        if self.tlog is not None:
+            self.tlog.write(data)
+        return [ReceivedMessage(m, address, arrival_ns, bytes(m.get_msgbuf())) for m in good]
+
+    def receive(self) -> list[ReceivedMessage]:
+        out = []
+        while True:
+            try:
+                data, address = self.sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:  # e.g. ICMP port unreachable reported on a later call
+                continue
+            out.extend(self.decode(data, address, time.monotonic_ns()))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TlogWriter:
+    """A MAVLink telemetry log: each record is an 8-byte big-endian µs timestamp (since 1970) and a packet.
+
+    Thread-safe; readable by ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``.
+    """
+
+    def __init__(self, path: str | Path):
+        self._file = open(path, "wb")
+        self._lock = threading.Lock()
+        self.records = 0
+
+    def write(self, packet: bytes, t_us: int | None = None) -> None:
+        stamp = struct.pack(">Q", int(time.time() * 1e6) if t_us is None else t_us)
+        with self._lock:
+            if not self._file.closed:
+                self._file.write(stamp + packet)
+                self.records += 1
+
+    def close(self) -> None:
+        with self._lock:
+            self._file.close()
+
+
+# --- message builders and readers (frames: NED / FRD, quaternion [w, x, y, z]) ---------
+
+
+def attitude_target(time_boot_ms: int, target_system: int, attitude: np.ndarray, body_rate: np.ndarray, throttle: float):
+    """SET_ATTITUDE_TARGET with attitude, body rates (rad/s) and normalized thrust; type_mask 0 (use all)."""
+    q = rotation_to_quaternion(attitude)
+    return mavlink.MAVLink_set_attitude_target_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, 0,
+        [float(v) for v in q], float(body_rate[0]), float(body_rate[1]), float(body_rate[2]), float(throttle),
+    )
+
+
+def command_long(target_system: int, command: int, *params: float, confirmation: int = 0):
+    p = list(params) + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(target_system, AUTOPILOT_COMPONENT_ID, command, confirmation, *p)
+
+
+def gcs_heartbeat():
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE, 3
+    )
+
+
+def statustext(severity: int, text: str):
+    return mavlink.MAVLink_statustext_message(severity, text.encode()[:50])
+
+
+def attitude_from_message(msg) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3,3), body rates (3,)) of an ATTITUDE_QUATERNION message."""
+    q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])
+    return quaternion_to_rotation(q), np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed])
+
+
+def is_finite_message(msg, fields) -> bool:
+    return all(math.isfinite(float(x)) for f in fields for x in np.atleast_1d(getattr(msg, f)))
+
+
+@dataclass
+class ModeFlags:
+    armed: bool
+    custom_mode: int
+
+
+def heartbeat_flags(msg) -> ModeFlags:
+    return ModeFlags(bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED), int(msg.custom_mode))
+

@@ -1,0 +1,233 @@
+"""Payload and link states over Eclipse Zenoh: keys, binary codecs, session configuration.
+
+No autopilot measures the payload or the links, so the plant publishes them
+(a motion-capture system or onboard link encoders would in a lab). Layout v1,
+little-endian, one sample per message::
+
+    header  "<4sHHQddHH"  magic b"PSTL", version 1, kind (1 payload, 2 links),
+                          seq (u64), sim_time_s (f64, since plant start),
+                          flight_time_s (f64, since the flight began; 0 while held),
+                          phase (u16: 0 held, 1 flying, 2 crashed, 3 landed), count (u16: links)
+    payload body  13 x f64: x0 (3, m NED), v0 (3, m/s NED), R0 as quaternion [w,x,y,z]
+                  (body to NED), Omega0 (3, rad/s body)
+    links body    count records of 3+3+1 f64 and 1 u32: q (unit, NED), omega (rad/s NED),
+                  tension (N, > 0 taut), slack_events (u32, times the tension went <= 0)
+
+A sample with a wrong magic, version, kind, size or a non-finite number raises
+:class:`CodecError` when decoded.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .geometry import quaternion_to_rotation, rotation_to_quaternion
+
+MAGIC = b"PSTL"
+VERSION = 1
+KIND_PAYLOAD, KIND_LINKS = 1, 2
+PHASE_HELD, PHASE_FLYING, PHASE_CRASHED, PHASE_LANDED = 0, 1, 2, 3
+PHASE_NAMES = {PHASE_HELD: "held", PHASE_FLYING: "flying", PHASE_CRASHED: "crashed", PHASE_LANDED: "landed"}
+
+_HEADER = struct.Struct("<4sHHQddHH")
+_PAYLOAD = struct.Struct("<13d")
+_LINK = np.dtype([("q", "<f8", 3), ("omega", "<f8", 3), ("tension", "<f8"), ("slack_events", "<u4")])
+
+DEFAULT_PREFIX = "payload_sitl"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class CodecError(ValueError):
+    """A Zenoh sample that is not a valid v1 payload/link sample."""
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    seq: int
+    sim_time: float
+    flight_time: float
+    phase: int
+
+
+@dataclass(frozen=True, slots=True)
+class PayloadSample:
+    header: Header
+    x0: np.ndarray
+    v0: np.ndarray
+    R0: np.ndarray
+    Omega0: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSample:
+    header: Header
+    q: np.ndarray
+    omega: np.ndarray
+    tension: np.ndarray
+    slack_events: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Keys:
+    payload: str
+    links: str
+    alive: str
+
+
+def keys(prefix: str = DEFAULT_PREFIX) -> Keys:
+    """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, liveliness ``<prefix>/alive``."""
+    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive")
+
+
+def encode_payload(h: Header, x0, v0, R0, Omega0) -> bytes:
+    quat = rotation_to_quaternion(np.asarray(R0))
+    return _HEADER.pack(MAGIC, VERSION, KIND_PAYLOAD, h.seq, h.sim_time, h.flight_time, h.phase, 0) + _PAYLOAD.pack(
+        *np.concatenate([x0, v0, quat, Omega0])
+    )
+
+
+def encode_links(h: Header, q, omega, tension, slack_events) -> bytes:
+    n = len(tension)
+    rec = np.empty(n, dtype=_LINK)
+    rec["q"], rec["omega"], rec["tension"], rec["slack_events"] = q, omega, tension, slack_events
+    return _HEADER.pack(MAGIC, VERSION, KIND_LINKS, h.seq, h.sim_time, h.flight_time, h.phase, n) + rec.tobytes()
+
+
+def _header(data: bytes, kind: int) -> tuple[Header, int]:
+    if len(data) < _HEADER.size:
+        raise CodecError(f"sample of {len(data)} bytes is shorter than the {_HEADER.size}-byte header")
+    magic, version, got_kind, seq, sim_time, flight_time, phase, count = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise CodecError(f"bad magic {magic!r}")
+    if version != VERSION:
+        raise CodecError(f"layout version {version}, this build reads {VERSION}")
+    if got_kind != kind:
+        raise CodecError(f"sample kind {got_kind}, expected {kind}")
+    if not (np.isfinite(sim_time) and np.isfinite(flight_time)) or phase not in PHASE_NAMES:
+        raise CodecError("header times not finite or unknown phase")
+    return Header(seq, sim_time, flight_time, phase), count
+
+
+def decode_payload(data: bytes) -> PayloadSample:
+    data = bytes(data)
+    h, _ = _header(data, KIND_PAYLOAD)
+    if len(data) != _HEADER.size + _PAYLOAD.size:
+        raise CodecError(f"payload sample of {len(data)} bytes, expected {_HEADER.size + _PAYLOAD.size}")
+    v = np.array(_PAYLOAD.unpack_from(data, _HEADER.size))
+    if not np.all(np.isfinite(v)):
+        raise CodecError("payload sample contains a non-finite value")
+    quat = v[6:10]
+    if abs(np.linalg.norm(quat) - 1.0) > 1e-6:
+        raise CodecError("payload attitude quaternion is not unit length")
+    return PayloadSample(h, v[0:3], v[3:6], quaternion_to_rotation(quat), v[10:13])
+
+
+def decode_links(data: bytes, expected_links: int | None = None) -> LinkSample:
+    data = bytes(data)
+    h, n = _header(data, KIND_LINKS)
+    if len(data) != _HEADER.size + n * _LINK.itemsize:
+        raise CodecError(f"link sample of {len(data)} bytes does not hold {n} links")
+    if expected_links is not None and n != expected_links:
+        raise CodecError(f"link sample has {n} links, the system has {expected_links}")
+    rec = np.frombuffer(data, dtype=_LINK, offset=_HEADER.size)
+    q, omega, tension = rec["q"].copy(), rec["omega"].copy(), rec["tension"].copy()
+    if not (np.all(np.isfinite(q)) and np.all(np.isfinite(omega)) and np.all(np.isfinite(tension))):
+        raise CodecError("link sample contains a non-finite value")
+    if np.abs(np.linalg.norm(q, axis=1) - 1.0).max(initial=0.0) > 1e-6:
+        raise CodecError("link direction is not a unit vector")
+    return LinkSample(h, q, omega, tension, rec["slack_events"].copy())
+
+
+def session_config(listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | Path | None = None):
+    """A Zenoh config: a JSON5 file if given, else peer mode without multicast scouting.
+
+    The plant listens (default ``tcp/127.0.0.1:7447``) and the ground controller
+    connects, so no router is needed.
+    """
+    import zenoh
+
+    if config_file is not None:
+        return zenoh.Config.from_file(str(config_file))
+    doc: dict = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
+    if listen:
+        doc["listen"] = {"endpoints": list(listen)}
+    if connect:
+        doc["connect"] = {"endpoints": list(connect)}
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+class PlantStateSubscriber:
+    """Latest payload and link samples of one plant, decoded as they arrive.
+
+    The Zenoh callbacks only decode and store (bad samples are counted and
+    dropped), then poke ``wakeup`` so a select() loop notices without polling.
+    """
+
+    def __init__(self, session, prefix: str, n_links: int, wakeup=None):
+        import threading
+
+        k = keys(prefix)
+        self._lock = threading.Lock()
+        self._n = n_links
+        self._wakeup = wakeup
+        self.payload: PayloadSample | None = None
+        self.links: LinkSample | None = None
+        self.payload_arrival_ns = 0
+        self.links_arrival_ns = 0
+        self.bad_samples = 0
+        self.alive: bool | None = None
+        self._subs = [
+            session.declare_subscriber(k.payload, self._on_payload),
+            session.declare_subscriber(k.links, self._on_links),
+            session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True),
+        ]
+
+    def _poke(self):
+        if self._wakeup is not None:
+            try:
+                self._wakeup()
+            except OSError:
+                pass
+
+    def _on_payload(self, sample):
+        import time
+
+        try:
+            decoded = decode_payload(bytes(sample.payload))
+        except CodecError:
+            self.bad_samples += 1
+            return
+        with self._lock:
+            self.payload, self.payload_arrival_ns = decoded, time.monotonic_ns()
+        self._poke()
+
+    def _on_links(self, sample):
+        import time
+
+        try:
+            decoded = decode_links(bytes(sample.payload), self._n)
+        except CodecError:
+            self.bad_samples += 1
+            return
+        with self._lock:
+            self.links, self.links_arrival_ns = decoded, time.monotonic_ns()
+        self._poke()
+
+    def _on_alive(self, sample):
+        self.alive = str(sample.kind).endswith("PUT")
+
+    def latest(self) -> tuple[PayloadSample | None, LinkSample | None]:
+        with self._lock:
+            return self.payload, self.links
+
+    def close(self):
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except Exception:  # the session may already be closed
+                pass

@@ -1,0 +1,401 @@
+"""The plant process: n simulated quadrotors that speak MAVLink over UDP, plus payload and links over Zenoh.
+
+Vehicle i (1-based) is MAVLink system i, component 1, on its own UDP socket. It
+sends to the ground station's address (default 127.0.0.1:14550) and answers
+whoever talks to it on that socket. Payload and link states go out over Zenoh.
+
+Time. ``sim_time`` starts at 0 when the plant starts and is what every message
+carries (``time_boot_ms``, Zenoh ``sim_time_s``). The system is held at its
+initial state, as if on a stand, until every vehicle is armed, in GUIDED_NOGPS
+and receiving setpoints; then the flight begins (``flight_time`` counts from
+there). Real-time mode steps the physics at wall-clock pace (times a speed
+factor). Lockstep mode, once flying, advances one control period only when every
+vehicle's setpoint for that period has arrived, or after a timeout.
+
+A flight ends as a crash when the payload centre or a vehicle reaches the ground
+plane, or as a landing when every vehicle is disarmed with the payload back near
+its stand and slow; either way the state is then frozen and reported.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import queue
+import select
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from protocol.geometry import rotation_to_quaternion
+from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
+from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
+from protocol.system import System, normalized_from_thrust, thrust_from_normalized
+from protocol import zenoh_link
+
+from .autopilot import AttitudeSetpoint, attitude_moment
+from .dynamics import accelerations
+from .integrator import step
+from .vehicle import (
+    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
+    VehicleAutopilot, default_intervals_us,
+)
+
+log = logging.getLogger("sitl_plant")
+
+
+@dataclass
+class PlantConfig:
+    """Options of ``sitl-plant`` (defaults documented in README.md)."""
+
+    system: System
+    initial_state: SystemState | None = None        # default: the paper's x0 = [1, 4.8, 0], at rest, links vertical
+    physics_rate_hz: float = 1000.0
+    telemetry_rate_hz: float = 200.0
+    gcs_address: tuple = ("127.0.0.1", DEFAULT_GCS_PORT)
+    vehicle_ports: tuple | None = None              # default: 14560 + 10 (i - 1) per vehicle; 0 = any free port
+    bind_host: str = "127.0.0.1"
+    zenoh_listen: tuple = (zenoh_link.DEFAULT_ENDPOINT,)
+    zenoh_connect: tuple = ()
+    zenoh_config_file: str | None = None
+    zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
+    lockstep: bool = False
+    lockstep_timeout_s: float = 0.5
+    speed: float = 1.0                               # real-time mode: simulated seconds per wall second
+    setpoint_timeout_s: float = 1.0
+    ground_down_m: float | None = None               # NED z of the ground; default 0.2 m below the payload's start
+    stand_radius_m: float = 0.1                      # a disarmed payload this close to its start has landed
+    stats_file: str | None = None
+    duration_s: float | None = None                  # stop after this much simulated time (None: until signalled)
+
+
+@dataclass
+class PlantStats:
+    ticks: int = 0
+    overruns: int = 0
+    lockstep_timeouts: int = 0
+    latency_ms: list = field(default_factory=list)
+    ticks_without_setpoint: int = 0
+    slack_steps: int = 0
+    outcome: str = "running"
+    flight_started_s: float | None = None
+    flight_ended_s: float | None = None
+
+
+class PlantServer:
+    def __init__(self, config: PlantConfig):
+        self.config = config
+        self.system = s = config.system
+        n = s.n
+        self.dt = 1.0 / config.physics_rate_hz
+        self.steps_per_tick = int(round(config.physics_rate_hz / config.telemetry_rate_hz))
+        if abs(self.steps_per_tick * config.telemetry_rate_hz - config.physics_rate_hz) > 1e-6:
+            raise ValueError("physics_rate_hz must be a whole multiple of telemetry_rate_hz")
+        self.state = config.initial_state or resting_state(n, x0=(1.0, 4.8, 0.0))
+        self.state.check_manifold()
+        self.stand_position = self.state.x0.copy()
+        self.ground_down = (self.state.x0[2] + 0.2) if config.ground_down_m is None else config.ground_down_m
+        hover = s.total_mass * s.gravity / n
+        hover_throttle = normalized_from_thrust(s, np.full(n, hover))  # the failsafe's hover thrust
+        self.vehicles = [
+            VehicleAutopilot(i, int(s.vehicle_ids[i]), float(hover_throttle[i]), config.setpoint_timeout_s,
+                             default_intervals_us(config.telemetry_rate_hz))
+            for i in range(n)
+        ]
+        ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
+        self.endpoints = [UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]), AUTOPILOT_COMPONENT_ID)
+                          for i in range(n)]
+        self.phase = zenoh_link.PHASE_HELD
+        self.sim_time = 0.0
+        self.flight_start = None
+        self.seq = 0
+        self.stats = PlantStats()
+        self.tension = np.zeros(n)
+        self.slack_events = np.zeros(n, dtype=np.uint32)
+        self._slack = np.zeros(n, dtype=bool)
+        self._tick_sent_ns: dict[int, int] = {}
+        self._tick_answered: set = set()
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._stop = threading.Event()
+        self._next_emit = {}
+        self._zenoh = None
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    @property
+    def vehicle_addresses(self) -> list[tuple]:
+        return [e.address for e in self.endpoints]
+
+    def stop(self, *_):
+        self._stop.set()
+
+    def run(self) -> PlantStats:
+        import zenoh
+
+        cfg = self.config
+        keys = zenoh_link.keys(cfg.zenoh_prefix)
+        session = zenoh.open(zenoh_link.session_config(list(cfg.zenoh_listen), list(cfg.zenoh_connect), cfg.zenoh_config_file))
+        try:
+            self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            token = session.liveliness().declare_token(keys.alive)
+            receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
+            receiver.start()
+            log.info("plant up: %d vehicles at %s, GCS %s, zenoh %s, %s", self.system.n, self.vehicle_addresses,
+                     cfg.gcs_address, cfg.zenoh_listen or cfg.zenoh_connect, "lockstep" if cfg.lockstep else f"real time x{cfg.speed}")
+            self._main_loop()
+            token.undeclare()
+        finally:
+            self._stop.set()
+            session.close()
+            for e in self.endpoints:
+                e.close()
+            self._write_stats()
+        return self.stats
+
+    # -- receiving -------------------------------------------------------------------
+
+    def _receive_loop(self):
+        """Timestamp datagrams as they arrive; the main loop handles them between physics steps."""
+        socks = {e.sock: i for i, e in enumerate(self.endpoints)}
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select(list(socks), [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for sock in ready:
+                i = socks[sock]
+                while True:
+                    try:
+                        data, address = sock.recvfrom(4096)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        break
+                    self._inbox.put((i, data, address, time.monotonic_ns()))
+
+    def _process_inbox(self):
+        while True:
+            try:
+                i, data, address, arrival_ns = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            endpoint, vehicle = self.endpoints[i], self.vehicles[i]
+            for rx in endpoint.decode(data, address, arrival_ns):
+                msg = rx.message
+                target = getattr(msg, "target_system", None)
+                if target not in (None, 0, vehicle.system_id):
+                    continue  # addressed to another vehicle
+                vehicle.gcs_address = address
+                before = vehicle.accepted
+                vehicle.handle(msg, self.sim_time, lambda m, a=address, e=endpoint: e.send(m, a))
+                if vehicle.accepted > before:
+                    self._record_latency(vehicle, arrival_ns)
+
+    def _record_latency(self, vehicle, arrival_ns):
+        tick = vehicle.setpoint.time_boot_ms
+        sent = self._tick_sent_ns.get(tick)
+        if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
+            self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
+            self._tick_answered.add((tick, vehicle.index))
+
+    # -- main loop -------------------------------------------------------------------
+
+    def _main_loop(self):
+        cfg = self.config
+        wall_dt = self.dt / cfg.speed
+        next_wall = time.monotonic()
+        step_index = 0
+        while not self._stop.is_set():
+            self._process_inbox()
+            if step_index % self.steps_per_tick == 0:
+                self._tick()
+                if cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING:
+                    self._wait_for_setpoints()
+                    next_wall = time.monotonic()
+            self._physics_step()
+            step_index += 1
+            self.sim_time = step_index * self.dt
+            if cfg.duration_s is not None and self.sim_time >= cfg.duration_s:
+                break
+            if not (cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING):
+                next_wall += wall_dt
+                delay = next_wall - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                elif delay < -wall_dt:
+                    self.stats.overruns += 1
+                    if delay < -0.1:  # far behind (e.g. the machine stalled): resynchronize, do not sprint
+                        next_wall = time.monotonic()
+
+    def _wait_for_setpoints(self):
+        """Lockstep: block until every vehicle has a setpoint computed from this tick's state."""
+        tick = int(round(self.sim_time * 1000))
+        deadline = time.monotonic() + self.config.lockstep_timeout_s
+        while not self._stop.is_set():
+            self._process_inbox()
+            if all(v.setpoint is not None and v.setpoint.time_boot_ms >= tick for v in self.vehicles):
+                return
+            if time.monotonic() > deadline:
+                self.stats.lockstep_timeouts += 1
+                return
+            time.sleep(0.0001)
+
+    def _physics_step(self):
+        s = self.system
+        vehicles = self.vehicles
+        if self.phase == zenoh_link.PHASE_HELD:
+            if all(v.receiving_setpoints for v in vehicles):
+                self.phase = zenoh_link.PHASE_FLYING
+                self.flight_start = self.sim_time
+                self.stats.flight_started_s = self.sim_time
+                self._broadcast(mavlink.MAV_SEVERITY_NOTICE, f"flight started at t={self.sim_time:.3f}s")
+            return
+        if self.phase != zenoh_link.PHASE_FLYING:
+            return
+        state = self.state
+        parts = [v.setpoint_in_force(state.R[i]) for i, v in enumerate(vehicles)]
+        setpoint = AttitudeSetpoint(np.array([p[0] for p in parts]), np.array([p[1] for p in parts]),
+                                    np.array([p[2] for p in parts]))
+        armed = np.array([v.armed for v in vehicles])
+        thrust = np.where(armed, thrust_from_normalized(s, setpoint.throttle), 0.0)
+        moment = np.where(armed[:, None], attitude_moment(s, state, setpoint), 0.0)
+        self.state = step(s, state, thrust, moment, self.dt)
+        self.tension = accelerations(s, self.state, thrust, moment).tension
+        slack = self.tension <= 0.0
+        self.slack_events += (slack & ~self._slack).astype(np.uint32)
+        self.stats.slack_steps += int(slack.any())
+        self._slack = slack
+        self._check_end(armed)
+
+    def _check_end(self, armed):
+        st = self.state
+        xi = vehicle_positions(self.system.attach, self.system.link_length, st)
+        if st.x0[2] >= self.ground_down or np.any(xi[:, 2] >= self.ground_down):
+            what = "payload" if st.x0[2] >= self.ground_down else f"vehicle {int(np.argmax(xi[:, 2]) + 1)}"
+            self._end(zenoh_link.PHASE_CRASHED, "crash", f"CRASH: {what} hit the ground at t={self.sim_time:.3f}s")
+        elif not armed.any() and np.linalg.norm(st.x0 - self.stand_position) < self.config.stand_radius_m \
+                and np.linalg.norm(st.v0) < 0.3:
+            self._end(zenoh_link.PHASE_LANDED, "landed", f"landed on the stand at t={self.sim_time:.3f}s")
+
+    def _end(self, phase, outcome, text):
+        self.phase = phase
+        self.stats.outcome = outcome
+        self.stats.flight_ended_s = self.sim_time
+        log.warning(text)
+        self._broadcast(mavlink.MAV_SEVERITY_CRITICAL if outcome == "crash" else mavlink.MAV_SEVERITY_NOTICE, text)
+
+    def _broadcast(self, severity, text):
+        for i, v in enumerate(self.vehicles):
+            self.endpoints[i].send(statustext(severity, text), v.gcs_address or self.config.gcs_address)
+
+    # -- outgoing telemetry ----------------------------------------------------------
+
+    def _tick(self):
+        """Telemetry for this instant: MAVLink per vehicle, payload and links over Zenoh, timers."""
+        self.stats.ticks += 1
+        tick_ms = int(round(self.sim_time * 1000))
+        flying = self.phase == zenoh_link.PHASE_FLYING
+        if flying and self._tick_sent_ns:
+            prev = max(self._tick_sent_ns)
+            self.stats.ticks_without_setpoint += sum((prev, v.index) not in self._tick_answered for v in self.vehicles)
+        now_ns = time.monotonic_ns()
+        self._tick_sent_ns[tick_ms] = now_ns
+        if len(self._tick_sent_ns) > 2000:
+            for k in sorted(self._tick_sent_ns)[:1000]:
+                del self._tick_sent_ns[k]
+            self._tick_answered = {a for a in self._tick_answered if a[0] in self._tick_sent_ns}
+        self._publish_zenoh()
+        st = self.state
+        s = self.system
+        xi = vehicle_positions(s.attach, s.link_length, st)
+        vi = vehicle_velocities(s.attach, s.link_length, st)
+        quats = rotation_to_quaternion(st.R)
+        for i, v in enumerate(self.vehicles):
+            v.check_timeout(self.sim_time, lambda m, i=i, v=v: self.endpoints[i].send(m, v.gcs_address or self.config.gcs_address))
+            address = v.gcs_address or self.config.gcs_address
+            e = self.endpoints[i]
+            if self._due(i, ATTITUDE_QUATERNION_ID):
+                q = quats[i]
+                w = st.Omega[i]
+                e.send(mavlink.MAVLink_attitude_quaternion_message(tick_ms, *q, *w), address)
+            if self._due(i, LOCAL_POSITION_NED_ID):
+                e.send(mavlink.MAVLink_local_position_ned_message(tick_ms, *xi[i], *vi[i]), address)
+            if self._due(i, ATTITUDE_TARGET_ID) and v.setpoint is not None and v.armed:
+                sp = v.setpoint
+                e.send(mavlink.MAVLink_attitude_target_message(tick_ms, sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
+                                                               *sp.body_rate, sp.throttle), address)
+            if self._due(i, HEARTBEAT_ID):
+                e.send(v.heartbeat(), address)
+            if self._due(i, SYS_STATUS_ID):
+                e.send(mavlink.MAVLink_sys_status_message(0, 0, 0, int(min(1000, 1000 * self.stats.overruns / max(1, self.stats.ticks))),
+                                                          16800, -1, -1, 0, 0, 0, 0, 0, 0), address)
+
+    def _due(self, i, message_id) -> bool:
+        interval = self.vehicles[i].intervals_us.get(message_id, -1)
+        if interval < 0:
+            return False
+        key = (i, message_id)
+        due_at = self._next_emit.get(key, 0.0)
+        if self.sim_time + 1e-9 >= due_at:
+            self._next_emit[key] = max(due_at + interval / 1e6, self.sim_time) if due_at else self.sim_time + interval / 1e6
+            return True
+        return False
+
+    def _publish_zenoh(self):
+        st = self.state
+        flight_time = 0.0 if self.flight_start is None else self.sim_time - self.flight_start
+        header = zenoh_link.Header(self.seq, self.sim_time, flight_time, self.phase)
+        self.seq += 1
+        self._pub_payload.put(zenoh_link.encode_payload(header, st.x0, st.v0, st.R0, st.Omega0))
+        self._pub_links.put(zenoh_link.encode_links(header, st.q, st.omega, self.tension, self.slack_events))
+
+    # -- report ----------------------------------------------------------------------
+
+    def report(self) -> dict:
+        lat = np.array(self.stats.latency_ms)
+        return {
+            "outcome": self.stats.outcome,
+            "sim_time_s": self.sim_time,
+            "flight_started_s": self.stats.flight_started_s,
+            "flight_ended_s": self.stats.flight_ended_s,
+            "ticks": self.stats.ticks,
+            "overruns": self.stats.overruns,
+            "lockstep_timeouts": self.stats.lockstep_timeouts,
+            "ticks_without_setpoint": self.stats.ticks_without_setpoint,
+            "slack_steps": self.stats.slack_steps,
+            "slack_events": self.slack_events.tolist(),
+            "latency_ms": {
+                "count": int(lat.size),
+                "p50": float(np.percentile(lat, 50)) if lat.size else None,
+                "p99": float(np.percentile(lat, 99)) if lat.size else None,
+                "max": float(lat.max()) if lat.size else None,
+            },
+            "vehicles": [
+                {"id": v.system_id, "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
+                 "setpoints_rejected": dict(v.rejected), "setpoint_timeouts": v.timeouts,
+                 "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
+                for i, v in enumerate(self.vehicles)
+            ],
+        }
+
+    def _write_stats(self):
+        if self.config.stats_file:
+            Path(self.config.stats_file).write_text(json.dumps(self.report(), indent=2))
+
+
+def run(config: PlantConfig) -> int:
+    """Run the plant until SIGINT/SIGTERM or ``duration_s``; returns the process exit code."""
+    import sys
+
+    sys.setswitchinterval(2e-4)  # let the receiver thread timestamp datagrams promptly
+    server = PlantServer(config)
+    signal.signal(signal.SIGINT, server.stop)
+    signal.signal(signal.SIGTERM, server.stop)
+    server.run()
+    return 0
