@@ -234,32 +234,35 @@ class Controller:
         method for ODEs). ``length = 3`` gives ``mu_id`` and its first two
         derivatives, which is what ``omega_id`` and its rate need.
         """
-        x = [state.x0]
-        v = [state.v0]
-        R = [state.R0]
-        W = [state.Omega0]
+        # Taylor coefficients of the payload state, filled one order per pass.
+        x = np.zeros((length, 3))
+        v = np.zeros((length, 3))
+        R = np.zeros((length, 3, 3))
+        W = np.zeros((length, 3))
+        x[0], v[0], R[0], W[0] = state.x0, state.v0, state.R0, state.Omega0
         q_jet = np.stack([state.q, cross(state.omega, state.q)])  # q, dq/dt (parallel part of omega drops out)
         for L in range(1, length + 1):
-            F_d, M_d, mu_d = self._desired_link_forces(np.array(x), np.array(v), np.array(R), np.array(W), reference)
+            F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference)
             if L == length:
                 return F_d, M_d, mu_d
             qj = q_jet[:L]
             mu = taylor.multiply(taylor.dot(qj, mu_d)[..., None], qj)  # (mui)
-            R_jet = np.array(R)
-            W_jet = np.array(W)
-            lin, ang = self._payload_response(mu, R_jet, W_jet)
-            # Next Taylor coefficient of each state: c_{L} = (rate coefficient L-1) / L.
-            x.append(v[L - 1] / L)
-            accel = lin[L - 1] + (self.system.gravity * E3 if L == 1 else 0.0)
-            v.append(accel / L)
-            R.append(taylor.contract("ab,bc->ac", R_jet, hat(W_jet))[L - 1] / L)
-            W.append(ang[L - 1] / L)
+            lin, ang = self._payload_response(mu, R[:L], W[:L])
+            # Next Taylor coefficient of each state: c_L = (coefficient L-1 of its rate) / L.
+            x[L] = v[L - 1] / L
+            v[L] = (lin[L - 1] + (self.system.gravity * E3 if L == 1 else 0.0)) / L
+            R[L] = taylor.contract("ab,bc->ac", R[:L], hat(W[:L]))[L - 1] / L
+            W[L] = ang[L - 1] / L
         raise AssertionError("unreachable")
 
     # -- the control law -----------------------------------------------------------
 
-    def update(self, t: float, state: SystemState, reference: ReferenceSample) -> Commands:
+    def update(self, t: float, state: SystemState, reference: ReferenceSample,
+               feedforward: LinkFeedforward | None = None) -> Commands:
         """Commands for ``state`` at time ``t`` (s) tracking ``reference`` (sampled at t).
+
+        ``feedforward`` may be ``self.link_feedforward(reference)`` computed ahead
+        of time (it depends on the reference only); it is computed here otherwise.
 
         Raises
         ------
@@ -296,7 +299,9 @@ class Controller:
         u_par = mu + (ml * w2 + m * qa)[:, None] * q
 
         # (uiperp): normal component, with omega_id = q_id x dq_id/dt and its rate.
-        ff = self.link_feedforward(reference) if self.feedforward != "zero" else None
+        ff = None
+        if self.feedforward != "zero":
+            ff = feedforward if feedforward is not None else self.link_feedforward(reference)
         if self.feedforward == "closed_loop":
             q_d_dot = taylor.derivative(q_d_jet)
             omega_d = cross(q_d, q_d_dot[0])

@@ -121,6 +121,7 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "bad_zenoh_samples": result.bad_zenoh_samples,
         "bad_datagrams": result.bad_datagrams,
         "compute_ms": result.compute_ms,
+        "input_wait_ms": result.input_wait_ms,
         "plant_outcome": plant_stats.get("outcome"),
     })
     return summary
@@ -139,6 +140,7 @@ def format_summary(summary: dict) -> str:
         ("loop latency p50 / p99 / max", f"{_fmt(lat.get('p50'), 'ms')} / {_fmt(lat.get('p99'), 'ms')} / {_fmt(lat.get('max'), 'ms')}"),
         ("missed control periods", summary.get("missed_control_periods")),
         ("controller compute p50 / p99", f"{summary['compute_ms']['p50']:.2f} / {summary['compute_ms']['p99']:.2f} ms"),
+        ("wait for inputs p50 / p99", f"{summary['input_wait_ms']['p50']:.2f} / {summary['input_wait_ms']['p99']:.2f} ms"),
     ]
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)

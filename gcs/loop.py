@@ -15,7 +15,7 @@ disarmed over the stand.
 from __future__ import annotations
 
 import logging
-import os
+import select
 import socket
 import sys
 import time
@@ -35,6 +35,9 @@ from .trajectory import Hover, ReturnToRest, Then, named
 from .vehicles import VehicleError, VehicleLinks
 
 log = logging.getLogger("gcs")
+
+
+POSITION_RATE_HZ = 50.0
 
 
 class ConnectionTimeout(RuntimeError):
@@ -73,6 +76,7 @@ class FlightResult:
     bad_zenoh_samples: int
     bad_datagrams: int
     compute_ms: dict = field(default_factory=dict)
+    input_wait_ms: dict = field(default_factory=dict)
 
 
 def fly(config: FlyConfig) -> FlightResult:
@@ -127,8 +131,9 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs) -> None
 
 def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
     for vid in links.vehicles:
-        for message_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED):
-            links.set_message_interval(vid, message_id, config.control_rate_hz)
+        # The controller uses each vehicle's attitude and rates every cycle; positions only for monitoring.
+        links.set_message_interval(vid, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, config.control_rate_hz)
+        links.set_message_interval(vid, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, POSITION_RATE_HZ)
         # ArduPilot reads SET_ATTITUDE_TARGET thrust as a climb rate unless GUID_OPTIONS bit 3 is set.
         if not links.set_param(vid, "GUID_OPTIONS", 8.0):
             log.warning("vehicle %d did not confirm GUID_OPTIONS=8 (thrust as thrust); an ArduPilot "
@@ -162,13 +167,15 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
     last_seq = -1
     missed = saturated = slack = control_errors = cycles = 0
     compute = []
+    input_wait = []  # ms from the newest Zenoh sample's arrival to the start of the computation
     outcome = "timeout"
     disarm_at = None
     next_progress = 0.0
     ids = [int(v) for v in s.vehicle_ids]
     vehicles = [links.vehicles[v] for v in ids]
     last_sample_ns = time.monotonic_ns()
-    import select
+    period = 1.0 / config.control_rate_hz
+    ahead = None  # (reference, feed-forward, trajectory) prepared for the next tick
 
     def begin_return(at_s: float):
         nonlocal trajectory, ending, disarm_at
@@ -225,18 +232,25 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
             if disarm_at is None and ending:
                 continue  # disarmed; waiting for the plant to report the landing
             started = time.perf_counter_ns()
+            input_wait.append((time.monotonic_ns() - max(inputs.payload_arrival_ns, inputs.links_arrival_ns)) / 1e6)
             try:
                 state = _state(s, payload, link_sample, links)
-                reference = trajectory.at(t)
-                cmd = ctrl.update(t, state, reference)
+                if ahead is not None and abs(ahead[0].t - t) < 1e-9 and ahead[2] is trajectory:
+                    reference, feedforward = ahead[0], ahead[1]
+                else:
+                    reference, feedforward = trajectory.at(t), None
+                cmd = ctrl.update(t, state, reference, feedforward)
             except (StateError, ControlError) as exc:
                 control_errors += 1
                 log.error("no setpoint this cycle: %s", exc)
                 continue
-            throttle = normalized_from_thrust(s, cmd.thrust)
-            for i, vid in enumerate(ids):
-                links.send_attitude_target(vid, tick_ms, cmd.attitude[i], cmd.body_rate[i], throttle[i])
+            links.send_attitude_targets(ids, tick_ms, cmd.attitude, cmd.body_rate, normalized_from_thrust(s, cmd.thrust))
             compute.append((time.perf_counter_ns() - started) / 1e6)
+            # The reference and its feed-forward depend on time only: prepare the next tick's now,
+            # off the path from state arrival to setpoint.
+            if phase == zenoh_link.PHASE_FLYING:
+                upcoming = trajectory.at(t + period)
+                ahead = (upcoming, ctrl.link_feedforward(upcoming) if ctrl.feedforward != "zero" else None, trajectory)
             cycles += 1
             saturated += bool(cmd.thrust_saturated.any())
             slack += bool(cmd.tension_not_positive.any())
@@ -260,6 +274,7 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
     if config.progress:
         print(file=sys.stderr)
     comp = np.array(compute) if compute else np.zeros(1)
+    wait = np.array(input_wait) if input_wait else np.zeros(1)
     return FlightResult(
         log=FlightLog.from_rows(rows) if rows else None,
         outcome=outcome,
@@ -272,4 +287,5 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
         bad_zenoh_samples=inputs.bad_samples,
         bad_datagrams=links.endpoint.counters.bad_datagrams,
         compute_ms={"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)), "max": float(comp.max())},
+        input_wait_ms={"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)), "max": float(wait.max())},
     )

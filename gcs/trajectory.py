@@ -38,6 +38,7 @@ class ReferenceSample:
     angular_velocity, angular_acceleration : (3,), rad/s, rad/s², payload body frame (Omega0d and its rate)
     position_jet : (JET_ORDER + 1, 3), Taylor coefficients of x0d
     attitude_jet : (JET_ORDER, 3, 3), Taylor coefficients of R0d
+    angular_velocity_jet : (JET_ORDER - 1, 3), Taylor coefficients of Omega0d
     """
 
     t: float
@@ -49,11 +50,7 @@ class ReferenceSample:
     angular_acceleration: np.ndarray
     position_jet: np.ndarray
     attitude_jet: np.ndarray
-
-    @property
-    def angular_velocity_jet(self) -> np.ndarray:
-        """Taylor coefficients of Omega0d, (JET_ORDER - 1, 3)."""
-        return taylor.vee_of_skew_product(self.attitude_jet, taylor.derivative(self.attitude_jet))
+    angular_velocity_jet: np.ndarray
 
 
 def _sample(t: float, position_jet: np.ndarray, attitude_jet: np.ndarray) -> ReferenceSample:
@@ -68,6 +65,7 @@ def _sample(t: float, position_jet: np.ndarray, attitude_jet: np.ndarray) -> Ref
         angular_acceleration=omega_jet[1],
         position_jet=position_jet,
         attitude_jet=attitude_jet,
+        angular_velocity_jet=omega_jet,
     )
 
 

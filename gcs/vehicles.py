@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.geometry import rotation_to_quaternion
 from protocol.mavlink_link import (
     GCS_COMPONENT_ID, GCS_SYSTEM_ID, GUIDED_NOGPS, TlogWriter, UdpEndpoint, attitude_from_message, attitude_target,
     command_long, gcs_heartbeat, mavlink,
@@ -169,10 +170,13 @@ class VehicleLinks:
 
     # -- setpoints -------------------------------------------------------------------
 
-    def send_attitude_target(self, system_id: int, time_boot_ms: int, attitude, body_rate, throttle) -> None:
-        v = self.vehicles[system_id]
-        self.endpoint.send(attitude_target(time_boot_ms, system_id, attitude, body_rate, throttle), v.address)
-        self.setpoints_sent += 1
+    def send_attitude_targets(self, system_ids, time_boot_ms: int, attitude, body_rate, throttle) -> None:
+        """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1."""
+        quaternions = rotation_to_quaternion(attitude)
+        for i, vid in enumerate(system_ids):
+            msg = attitude_target(time_boot_ms, vid, quaternions[i], body_rate[i], throttle[i])
+            self.endpoint.send(msg, self.vehicles[vid].address)
+        self.setpoints_sent += len(system_ids)
 
     def close(self):
         self.endpoint.close()

@@ -142,31 +142,40 @@ def project_tangent(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v - np.einsum("...i,...i->...", q, v)[..., None] * q
 
 
+def _quaternion_pivot_tensor() -> np.ndarray:
+    """C with ``K = I4 + einsum(C, R)``: K[a, b] = 4 p_a p_b for p = [w, x, y, z] (Shepperd's matrix)."""
+    c = np.zeros((4, 4, 3, 3))
+    # diagonal: 4w² = 1 + r00 + r11 + r22, 4x² = 1 + r00 - r11 - r22, ...
+    for a, signs in enumerate([(1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1)]):
+        for i in range(3):
+            c[a, a, i, i] = signs[i]
+    pairs = {  # off-diagonal: 4wx = r21 - r12, 4wy = r02 - r20, 4wz = r10 - r01, 4xy = r01 + r10, ...
+        (0, 1): [((2, 1), 1), ((1, 2), -1)], (0, 2): [((0, 2), 1), ((2, 0), -1)], (0, 3): [((1, 0), 1), ((0, 1), -1)],
+        (1, 2): [((0, 1), 1), ((1, 0), 1)], (1, 3): [((0, 2), 1), ((2, 0), 1)], (2, 3): [((1, 2), 1), ((2, 1), 1)],
+    }
+    for (a, b), terms in pairs.items():
+        for (i, j), sign in terms:
+            c[a, b, i, j] = c[b, a, i, j] = sign
+    return c
+
+
+_QUAT_PIVOT = _quaternion_pivot_tensor()
+
+
 def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
-    """Rotation matrix (body FRD to NED) to unit quaternion ``[w, x, y, z]`` with ``w >= 0``."""
+    """Rotation matrix (body FRD to NED) to unit quaternion ``[w, x, y, z]`` with ``w >= 0``.
+
+    Shepperd's method: ``K = 4 p p^T`` is linear in R; its row with the largest
+    diagonal entry, divided by the square root of that entry, is ``2 p`` to full precision.
+    """
     r = np.asarray(r, dtype=float)
-    tr = np.trace(r, axis1=-2, axis2=-1)
-    # Shepperd's method: pick the largest of 4w², 4x², 4y², 4z² for accuracy.
-    cand = np.stack(
-        [1.0 + tr, 1.0 + 2 * r[..., 0, 0] - tr, 1.0 + 2 * r[..., 1, 1] - tr, 1.0 + 2 * r[..., 2, 2] - tr],
-        axis=-1,
-    )
-    k = np.argmax(cand, axis=-1)
-    s = np.sqrt(np.maximum(np.take_along_axis(cand, k[..., None], axis=-1)[..., 0], 1e-300))
-    w = np.empty(r.shape[:-2] + (4,))
-    # Each row of the table gives [w, x, y, z] * 2 s for the chosen pivot.
-    opts = np.stack(
-        [
-            np.stack([s * s, r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1),
-            np.stack([r[..., 2, 1] - r[..., 1, 2], s * s, r[..., 0, 1] + r[..., 1, 0], r[..., 0, 2] + r[..., 2, 0]], -1),
-            np.stack([r[..., 0, 2] - r[..., 2, 0], r[..., 0, 1] + r[..., 1, 0], s * s, r[..., 1, 2] + r[..., 2, 1]], -1),
-            np.stack([r[..., 1, 0] - r[..., 0, 1], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 2] + r[..., 2, 1], s * s], -1),
-        ],
-        axis=-2,
-    )
-    w = np.take_along_axis(opts, k[..., None, None].repeat(4, axis=-1), axis=-2)[..., 0, :] / (2.0 * s[..., None])
-    w = w / np.linalg.norm(w, axis=-1, keepdims=True)
-    return np.where(w[..., :1] < 0, -w, w)
+    k = np.eye(4) + np.einsum("abij,...ij->...ab", _QUAT_PIVOT, r)
+    diag = np.diagonal(k, axis1=-2, axis2=-1)
+    pivot = np.argmax(diag, axis=-1)[..., None]
+    row = np.take_along_axis(k, pivot[..., None], axis=-2)[..., 0, :]
+    q = row / np.sqrt(np.take_along_axis(diag, pivot, axis=-1))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)
 
 
 def quaternion_to_rotation(quat: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .geometry import quaternion_to_rotation, rotation_to_quaternion
+from .geometry import quaternion_to_rotation
 
 # ArduPilot Copter custom modes used here (ArduCopter/mode.h).
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "GUIDED_NOGPS": 20}
@@ -156,9 +156,9 @@ class TlogWriter:
 # --- message builders and readers (frames: NED / FRD, quaternion [w, x, y, z]) ---------
 
 
-def attitude_target(time_boot_ms: int, target_system: int, attitude: np.ndarray, body_rate: np.ndarray, throttle: float):
-    """SET_ATTITUDE_TARGET with attitude, body rates (rad/s) and normalized thrust; type_mask 0 (use all)."""
-    q = rotation_to_quaternion(attitude)
+def attitude_target(time_boot_ms: int, target_system: int, q: np.ndarray, body_rate: np.ndarray, throttle: float):
+    """SET_ATTITUDE_TARGET with attitude quaternion ``q = [w, x, y, z]`` (body FRD to NED, see
+    :func:`protocol.geometry.rotation_to_quaternion`), body rates (rad/s) and normalized thrust; type_mask 0."""
     return mavlink.MAVLink_set_attitude_target_message(
         int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, 0,
         [float(v) for v in q], float(body_rate[0]), float(body_rate[1]), float(body_rate[2]), float(throttle),

@@ -69,7 +69,7 @@ def accelerations(system: System, state: SystemState, thrust: np.ndarray, moment
     qu = np.einsum("ij,ij->i", q, u)
     u_par = qu[:, None] * q
     w2 = np.einsum("ij,ij->i", omega, omega)
-    A = np.einsum("ab,nbc->nac", state.R0, system.attach_hat)  # R0 hat(rho_i)
+    A = state.R0 @ system.attach_hat  # R0 hat(rho_i), (n, 3, 3)
     centripetal = cross(state.Omega0, cross(state.Omega0, system.attach)) @ state.R0.T  # R0 hat(W0)^2 rho
     Qq = q[:, :, None] * q[:, None, :]
     r = u_par - (m * l * w2)[:, None] * q - m[:, None] * np.einsum("nab,nb->na", Qq, centripetal)
@@ -90,7 +90,7 @@ def accelerations(system: System, state: SystemState, thrust: np.ndarray, moment
 
     # Acceleration of each attachment point relative to gravity, the paper's a_i (ai0).
     a = rel_accel + centripetal - A @ payload_angular_accel
-    link_angular_accel = (cross(q, a) - cross(q, u) / m[:, None]) / l[:, None]
+    link_angular_accel = cross(q, a - u / m[:, None]) / l[:, None]
     tension = m * np.einsum("ij,ij->i", q, a) + m * l * w2 - qu
 
     J = system.vehicle_inertia

@@ -10,13 +10,18 @@ link rate ``omega_i`` is projected onto the tangent plane of its ``q_i`` at ever
 stage and at the end of the step: the exact flow keeps ``q_i . omega_i = 0``, so
 the projection removes only the O(h⁵) local error that would break it.
 Thrust and moments are held over the step (zero-order hold).
+
+A slope is one flat vector of Lie-algebra coordinates at the step's start,
+laid out as ``[dx0, dv0, dtheta0, dOmega0 | dtheta_q (n,3), domega (n,3),
+dtheta_R (n,3), dOmega (n,3)]``, so that the Runge-Kutta combinations are
+single array operations.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from protocol.geometry import project_tangent, so3_dexp_inv, so3_exp
+from protocol.geometry import so3_dexp_inv, so3_exp
 from protocol.state import SystemState
 from protocol.system import System
 
@@ -27,51 +32,54 @@ def step(system: System, state: SystemState, thrust: np.ndarray, moment: np.ndar
     """Advance ``state`` by ``dt`` seconds under constant thrust ``(n,)`` N and moment ``(n, 3)`` N·m."""
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
-    k1 = _slope(system, state, thrust, moment, None)
-    k2 = _slope(system, _advance(state, k1, 0.5 * dt), thrust, moment, _scaled(k1, 0.5 * dt))
-    k3 = _slope(system, _advance(state, k2, 0.5 * dt), thrust, moment, _scaled(k2, 0.5 * dt))
-    k4 = _slope(system, _advance(state, k3, dt), thrust, moment, _scaled(k3, dt))
-    combined = tuple((a + 2.0 * b + 2.0 * c + d) / 6.0 for a, b, c, d in zip(k1, k2, k3, k4))
-    end = _advance(state, combined, dt)
-    # The result is validated (finite, right shapes): a NaN input stops here, not later.
-    return SystemState(**{name: getattr(end, name) for name in SystemState.__slots__})
-
-
-# A slope is the tuple (dx0, dv0, dtheta0, dOmega0, dtheta_q, domega, dtheta_R, dOmega)
-# in the Lie-algebra coordinates of the step's starting point.
-
-
-def _slope(system, state, thrust, moment, offset):
-    acc = accelerations(system, state, thrust, moment)
-    w0, w, wq = state.Omega0, state.Omega, state.omega
-    if offset is not None:
-        # Body-trivialized rotations use dexp^{-1} at -theta; the spatial S² action at +theta.
-        w0 = so3_dexp_inv(-offset[2], w0)
-        wq = so3_dexp_inv(offset[4], wq)
-        w = so3_dexp_inv(-offset[6], w)
-    return (
-        state.v0, acc.payload_accel, w0, acc.payload_angular_accel,
-        wq, acc.link_angular_accel, w, acc.vehicle_angular_accel,
-    )
-
-
-def _scaled(slope, h):
-    return tuple(h * s for s in slope)
-
-
-def _advance(state: SystemState, slope, h: float) -> SystemState:
-    dx0, dv0, dth0, dW0, dthq, dw, dthR, dW = (h * s for s in slope)
     n = state.n
-    # One batched exponential for the payload, the links and the vehicles.
-    rot = so3_exp(np.concatenate([dth0[None], dthq, dthR]))
+    # Rotation vectors that are body-trivialized (payload, vehicles) enter dexp^-1 with a minus sign.
+    sign = np.ones((2 * n + 1, 1))
+    sign[0] = -1.0
+    sign[n + 1:] = -1.0
+    k1 = _slope(system, state, thrust, moment, None, sign)
+    k2 = _slope(system, _advance(state, k1, 0.5 * dt), thrust, moment, 0.5 * dt * k1, sign)
+    k3 = _slope(system, _advance(state, k2, 0.5 * dt), thrust, moment, 0.5 * dt * k2, sign)
+    k4 = _slope(system, _advance(state, k3, dt), thrust, moment, dt * k3, sign)
+    end = _advance(state, (k1 + 2.0 * (k2 + k3) + k4) / 6.0, dt)
+    # The result is validated (finite, right shapes): a NaN input stops here, not later.
+    return SystemState(end.x0, end.v0, end.R0, end.Omega0, end.q, end.omega, end.R, end.Omega)
+
+
+def _rotation_rows(flat: np.ndarray, n: int) -> np.ndarray:
+    """The (2n+1, 3) rotation-vector rows (payload, links, vehicles) of a flat slope."""
+    v = flat[12:].reshape(4, n, 3)
+    return np.concatenate([flat[6:9][None], v[0], v[2]])
+
+
+def _slope(system, state, thrust, moment, offset, sign) -> np.ndarray:
+    acc = accelerations(system, state, thrust, moment)
+    n = state.n
+    rates = np.concatenate([state.Omega0[None], state.omega, state.Omega])
+    if offset is not None:
+        theta = sign * _rotation_rows(offset, n)
+        rates = so3_dexp_inv(theta, rates)
+    return np.concatenate([
+        state.v0, acc.payload_accel, rates[0], acc.payload_angular_accel,
+        rates[1:n + 1].ravel(), acc.link_angular_accel.ravel(), rates[n + 1:].ravel(), acc.vehicle_angular_accel.ravel(),
+    ])
+
+
+def _advance(state: SystemState, slope: np.ndarray, h: float) -> SystemState:
+    n = state.n
+    inc = h * slope
+    rot = so3_exp(_rotation_rows(inc, n))  # one batched exponential for payload, links, vehicles
+    v = inc[12:].reshape(4, n, 3)
     q = np.einsum("nab,nb->na", rot[1:n + 1], state.q)
+    omega = state.omega + v[1]
+    omega = omega - np.einsum("ij,ij->i", q, omega)[:, None] * q
     return SystemState.unchecked(
-        x0=state.x0 + dx0,
-        v0=state.v0 + dv0,
+        x0=state.x0 + inc[0:3],
+        v0=state.v0 + inc[3:6],
         R0=state.R0 @ rot[0],
-        Omega0=state.Omega0 + dW0,
+        Omega0=state.Omega0 + inc[9:12],
         q=q,
-        omega=project_tangent(q, state.omega + dw),
+        omega=omega,
         R=state.R @ rot[n + 1:],
-        Omega=state.Omega + dW,
+        Omega=state.Omega + v[3],
     )

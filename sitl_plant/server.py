@@ -81,7 +81,7 @@ class PlantStats:
     lockstep_timeouts: int = 0
     latency_ms: list = field(default_factory=list)
     ticks_without_setpoint: int = 0
-    slack_steps: int = 0
+    slack_ticks: int = 0
     outcome: str = "running"
     flight_started_s: float | None = None
     flight_ended_s: float | None = None
@@ -123,7 +123,11 @@ class PlantServer:
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._next_emit = {}
-        self._zenoh = None
+        self._applied = (np.zeros(n), np.zeros((n, 3)))
+        self._step_index = 0
+        self._flight_start_step = 0
+        self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
+        self._tick_ns: list = []  # wall time of each telemetry tick
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -214,12 +218,18 @@ class PlantServer:
         while not self._stop.is_set():
             self._process_inbox()
             if step_index % self.steps_per_tick == 0:
+                t0 = time.perf_counter_ns()
                 self._tick()
+                self._tick_ns.append(time.perf_counter_ns() - t0)
                 if cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING:
                     self._wait_for_setpoints()
                     next_wall = time.monotonic()
+            t0 = time.perf_counter_ns()
             self._physics_step()
+            if self.phase == zenoh_link.PHASE_FLYING:
+                self._step_ns.append(time.perf_counter_ns() - t0)
             step_index += 1
+            self._step_index = step_index
             self.sim_time = step_index * self.dt
             if cfg.duration_s is not None and self.sim_time >= cfg.duration_s:
                 break
@@ -228,10 +238,10 @@ class PlantServer:
                 delay = next_wall - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-                elif delay < -wall_dt:
-                    self.stats.overruns += 1
-                    if delay < -0.1:  # far behind (e.g. the machine stalled): resynchronize, do not sprint
-                        next_wall = time.monotonic()
+                elif step_index % self.steps_per_tick == 0 and delay < -wall_dt:
+                    self.stats.overruns += 1  # a telemetry tick starts more than one physics step late
+                if delay < -0.1:  # far behind (the machine stalled): resynchronize rather than sprint
+                    next_wall = time.monotonic()
 
     def _wait_for_setpoints(self):
         """Lockstep: block until every vehicle has a setpoint computed from this tick's state."""
@@ -253,6 +263,7 @@ class PlantServer:
             if all(v.receiving_setpoints for v in vehicles):
                 self.phase = zenoh_link.PHASE_FLYING
                 self.flight_start = self.sim_time
+                self._flight_start_step = self._step_index
                 self.stats.flight_started_s = self.sim_time
                 self._broadcast(mavlink.MAV_SEVERITY_NOTICE, f"flight started at t={self.sim_time:.3f}s")
             return
@@ -266,12 +277,19 @@ class PlantServer:
         thrust = np.where(armed, thrust_from_normalized(s, setpoint.throttle), 0.0)
         moment = np.where(armed[:, None], attitude_moment(s, state, setpoint), 0.0)
         self.state = step(s, state, thrust, moment, self.dt)
-        self.tension = accelerations(s, self.state, thrust, moment).tension
+        self._applied = (thrust, moment)
+        self._check_end(armed)
+
+    def _update_tensions(self):
+        """Link tensions of the current state under the inputs in force (once per telemetry tick)."""
+        if self.phase != zenoh_link.PHASE_FLYING:
+            return
+        thrust, moment = self._applied
+        self.tension = accelerations(self.system, self.state, thrust, moment).tension
         slack = self.tension <= 0.0
         self.slack_events += (slack & ~self._slack).astype(np.uint32)
-        self.stats.slack_steps += int(slack.any())
+        self.stats.slack_ticks += int(slack.any())
         self._slack = slack
-        self._check_end(armed)
 
     def _check_end(self, armed):
         st = self.state
@@ -304,26 +322,26 @@ class PlantServer:
         if flying and self._tick_sent_ns:
             prev = max(self._tick_sent_ns)
             self.stats.ticks_without_setpoint += sum((prev, v.index) not in self._tick_answered for v in self.vehicles)
-        now_ns = time.monotonic_ns()
-        self._tick_sent_ns[tick_ms] = now_ns
+        st = self.state
+        s = self.system
+        quats = rotation_to_quaternion(st.R)
+        # The state's time, for the loop latency: stamped just before the first message of this tick leaves.
+        self._update_tensions()
+        self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
             self._tick_answered = {a for a in self._tick_answered if a[0] in self._tick_sent_ns}
+        addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
+        for i in range(s.n):  # the ground controller's critical input first
+            if self._due(i, ATTITUDE_QUATERNION_ID):
+                self.endpoints[i].send(mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]), addresses[i])
         self._publish_zenoh()
-        st = self.state
-        s = self.system
         xi = vehicle_positions(s.attach, s.link_length, st)
         vi = vehicle_velocities(s.attach, s.link_length, st)
-        quats = rotation_to_quaternion(st.R)
         for i, v in enumerate(self.vehicles):
-            v.check_timeout(self.sim_time, lambda m, i=i, v=v: self.endpoints[i].send(m, v.gcs_address or self.config.gcs_address))
-            address = v.gcs_address or self.config.gcs_address
-            e = self.endpoints[i]
-            if self._due(i, ATTITUDE_QUATERNION_ID):
-                q = quats[i]
-                w = st.Omega[i]
-                e.send(mavlink.MAVLink_attitude_quaternion_message(tick_ms, *q, *w), address)
+            address, e = addresses[i], self.endpoints[i]
+            v.check_timeout(self.sim_time, lambda m, e=e, a=address: e.send(m, a))
             if self._due(i, LOCAL_POSITION_NED_ID):
                 e.send(mavlink.MAVLink_local_position_ned_message(tick_ms, *xi[i], *vi[i]), address)
             if self._due(i, ATTITUDE_TARGET_ID) and v.setpoint is not None and v.armed:
@@ -349,7 +367,8 @@ class PlantServer:
 
     def _publish_zenoh(self):
         st = self.state
-        flight_time = 0.0 if self.flight_start is None else self.sim_time - self.flight_start
+        # From whole step counts, so that lockstep runs see bit-identical trajectory times.
+        flight_time = 0.0 if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
         header = zenoh_link.Header(self.seq, self.sim_time, flight_time, self.phase)
         self.seq += 1
         self._pub_payload.put(zenoh_link.encode_payload(header, st.x0, st.v0, st.R0, st.Omega0))
@@ -368,7 +387,7 @@ class PlantServer:
             "overruns": self.stats.overruns,
             "lockstep_timeouts": self.stats.lockstep_timeouts,
             "ticks_without_setpoint": self.stats.ticks_without_setpoint,
-            "slack_steps": self.stats.slack_steps,
+            "slack_ticks": self.stats.slack_ticks,
             "slack_events": self.slack_events.tolist(),
             "latency_ms": {
                 "count": int(lat.size),
@@ -376,6 +395,8 @@ class PlantServer:
                 "p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "max": float(lat.max()) if lat.size else None,
             },
+            "physics_step_ms": _percentiles(self._step_ns, 1e-6),
+            "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
             "vehicles": [
                 {"id": v.system_id, "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
                  "setpoints_rejected": dict(v.rejected), "setpoint_timeouts": v.timeouts,
@@ -387,6 +408,13 @@ class PlantServer:
     def _write_stats(self):
         if self.config.stats_file:
             Path(self.config.stats_file).write_text(json.dumps(self.report(), indent=2))
+
+
+def _percentiles(values, scale=1.0) -> dict:
+    if not values:
+        return {"count": 0}
+    a = np.asarray(values, dtype=float) * scale
+    return {"count": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 def run(config: PlantConfig) -> int:

@@ -41,7 +41,7 @@ def default_intervals_us(telemetry_rate_hz: float) -> dict[int, int]:
         SYS_STATUS_ID: 1_000_000,
         ATTITUDE_QUATERNION_ID: telemetry,
         LOCAL_POSITION_NED_ID: telemetry,
-        ATTITUDE_TARGET_ID: telemetry,
+        ATTITUDE_TARGET_ID: 100_000,  # the echo of the setpoint in use, 10 Hz
     }
 
 
