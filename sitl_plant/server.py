@@ -249,7 +249,8 @@ class PlantServer:
         deadline = time.monotonic() + self.config.lockstep_timeout_s
         while not self._stop.is_set():
             self._process_inbox()
-            if all(v.setpoint is not None and v.setpoint.time_boot_ms >= tick for v in self.vehicles):
+            # A disarmed vehicle expects no setpoints (the flight is ending): do not wait for it.
+            if all(v.setpoint is not None and v.setpoint.time_boot_ms >= tick for v in self.vehicles if v.armed):
                 return
             if time.monotonic() > deadline:
                 self.stats.lockstep_timeouts += 1
@@ -260,7 +261,9 @@ class PlantServer:
         s = self.system
         vehicles = self.vehicles
         if self.phase == zenoh_link.PHASE_HELD:
-            if all(v.receiving_setpoints for v in vehicles):
+            # Start on a telemetry tick, so that ticks fall on whole control periods of flight time.
+            at_tick = self._step_index % self.steps_per_tick == 0
+            if at_tick and all(v.receiving_setpoints for v in vehicles):
                 self.phase = zenoh_link.PHASE_FLYING
                 self.flight_start = self.sim_time
                 self._flight_start_step = self._step_index

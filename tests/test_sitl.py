@@ -1,0 +1,240 @@
+"""Layer 4: plant and ground controller as separate processes over UDP and Zenoh."""
+
+from __future__ import annotations
+
+import select
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from gcs.demo import DemoConfig, run_demo
+from gcs.loop import ConnectionTimeout, FlyConfig, fly
+from protocol import zenoh_link
+from protocol.mavlink_link import attitude_target, mavlink
+from protocol.system import load_system
+
+from .sitl_helpers import connect, pump, running_plant
+
+SYSTEM = load_system("lee2014")
+LEVEL = np.eye(3)
+HOVER_THROTTLE = SYSTEM.total_mass * SYSTEM.gravity / 3 / SYSTEM.max_thrust[0]
+
+
+@pytest.fixture(scope="module")
+def lockstep_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    summary = run_demo(DemoConfig(system=SYSTEM, duration_s=20.0, lockstep=True, out=out, progress=False))
+    return out, summary
+
+
+def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):
+    out, summary = lockstep_demo
+    assert summary["outcome"] == "landed", summary
+    assert summary["payload_position_rms_m"] <= 2e-3, summary
+    assert summary["payload_attitude_error_max"] <= 1e-5, summary
+    assert summary["link_direction_error_max"] <= 1e-4, summary
+    assert summary["vehicle_attitude_error_max"] <= 1e-3, summary
+    assert summary["min_tension_n"] > 0
+    assert summary["setpoints_rejected"] == 0
+    assert summary["setpoints_accepted"] == summary["setpoints_sent"] > 3 * 200 * 20
+    assert summary["lockstep_timeouts"] == 0
+    for name in ("summary.json", "states.npz", "telemetry.tlog", "fig3_errors.png", "fig2_views.png"):
+        assert (out / name).stat().st_size > 0, name
+    states = np.load(out / "states.npz")
+    for key in ("t", "x0", "x0_des", "R0", "R0_des", "q", "q_des", "R", "R_des", "thrust", "tension"):
+        assert key in states and len(states[key]) == len(states["t"]), key
+
+
+def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
+    from pymavlink import mavutil
+
+    out, _ = lockstep_demo
+    log = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
+    seen = {}
+    stamps = []
+    while (msg := log.recv_match()) is not None:
+        seen.setdefault((msg.get_srcSystem(), msg.get_type()), 0)
+        seen[(msg.get_srcSystem(), msg.get_type())] += 1
+        stamps.append(msg._timestamp)
+    for vid in (1, 2, 3):
+        assert seen.get((vid, "ATTITUDE_QUATERNION"), 0) > 1000
+        assert seen.get((vid, "HEARTBEAT"), 0) >= 10
+        assert seen.get((vid, "COMMAND_ACK"), 0) >= 4
+    assert seen[(255, "SET_ATTITUDE_TARGET")] > 3 * 200 * 20
+    assert seen[(255, "COMMAND_LONG")] >= 12 and seen[(255, "HEARTBEAT")] >= 10
+    assert abs(stamps[-1] - time.time()) < 3600  # real wall-clock timestamps
+    dump = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "SET_ATTITUDE_TARGET",
+                           str(out / "telemetry.tlog")], capture_output=True, text=True, timeout=120)
+    assert dump.returncode == 0 and dump.stdout.count("SET_ATTITUDE_TARGET") > 1000
+
+
+def test_lockstep_runs_are_deterministic(tmp_path):
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        run_demo(DemoConfig(system=SYSTEM, duration_s=3.0, lockstep=True, out=out, plots=False, progress=False))
+        runs.append(np.load(out / "states.npz"))
+    a, b = runs
+    assert len(a["t"]) == len(b["t"])
+    for key in ("t", "x0", "q", "R", "thrust"):
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
+    with running_plant(tmp_path) as plant:
+        links = connect(plant)
+        v1 = links.vehicles[1].address
+        send = lambda: links.endpoint.send(attitude_target(0, 1, np.array([1.0, 0, 0, 0]), np.zeros(3), 0.5), v1)
+        send()
+        pump(links, 0.1)
+        links.arm(1)
+        send()
+        pump(links, 0.1)
+        links.set_guided_nogps(1)
+        send()
+        pump(links, 0.2)
+        stats = plant.stop()
+    v = stats["vehicles"][0]
+    assert v["setpoints_rejected"] == {"not_armed": 1, "not_in_guided_nogps": 1}
+    assert v["setpoints_accepted"] == 1
+    assert stats["flight_started_s"] is None  # vehicles 2 and 3 never joined: still on the stand
+
+
+def test_malformed_setpoints_and_datagrams_are_counted_and_dropped(tmp_path):
+    with running_plant(tmp_path) as plant:
+        links = connect(plant)
+        links.set_guided_nogps(1)
+        links.arm(1)
+        addr = links.vehicles[1].address
+        msg = mavlink.MAVLink_set_attitude_target_message
+        bad = [
+            msg(0, 1, 1, 0, [0.9, 0.0, 0.0, 0.0], 0, 0, 0, 0.5),            # quaternion not unit
+            msg(0, 1, 1, 0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, float("nan")),   # NaN thrust
+            msg(0, 1, 1, 0, [float("nan"), 0.0, 0.0, 0.0], 0, 0, 0, 0.5),   # NaN attitude
+            msg(0, 1, 1, 1 | 2, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0.5),        # only two rate bits ignored
+            msg(0, 1, 1, 64, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0.5),           # throttle ignored
+            msg(0, 1, 1, 0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 1.5),            # thrust out of range
+            msg(0, 2, 1, 0, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 0.5),            # addressed to vehicle 2
+        ]
+        for m in bad:
+            links.endpoint.send(m, addr)
+        for garbage in (b"\xfd\x09\x00\x00\x00garbage", b"", b"\x00" * 300, b"\xfe\x01"):
+            links.endpoint.sock.sendto(garbage, addr)
+        pump(links, 0.3)
+        # the vehicle is still alive and answering
+        assert links.command(1, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1) == mavlink.MAV_RESULT_ACCEPTED
+        stats = plant.stop()
+    v = stats["vehicles"][0]
+    assert v["setpoints_accepted"] == 0
+    assert v["setpoints_rejected"] == {"quaternion_not_unit": 1, "not_finite": 2, "partial_rate_mask": 1,
+                                       "throttle_ignored": 1, "thrust_out_of_range": 1}
+    assert v["bad_datagrams"] >= 3
+    assert stats["vehicles"][1]["setpoints_accepted"] == 0  # the one addressed to 2 went to 1's socket: ignored
+
+
+def _stream(links, ids, seconds, throttle=HOVER_THROTTLE):
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        links.send_attitude_targets(ids, 0, np.tile(LEVEL, (len(ids), 1, 1)), np.zeros((len(ids), 3)),
+                                    np.full(len(ids), throttle))
+        pump(links, 0.02)
+
+
+def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
+    with running_plant(tmp_path, "--ground", "100") as plant:
+        links = connect(plant)
+        for vid in (1, 2, 3):
+            links.set_guided_nogps(vid)
+            links.arm(vid)
+        _stream(links, [1, 2, 3], 0.5)
+        _stream(links, [1, 3], 1.6)          # vehicle 2 hears nothing for 1.6 s
+        timed_out = list(links.vehicles[2].statustext)
+        _stream(links, [1, 2, 3], 0.5)
+        stats = plant.stop()
+    assert any("setpoint timeout" in t for t in timed_out), timed_out
+    assert any("setpoints resumed" in t for t in links.vehicles[2].statustext)
+    assert [v["setpoint_timeouts"] for v in stats["vehicles"]] == [0, 1, 0]
+    assert stats["flight_started_s"] is not None
+
+
+def test_ground_contact_ends_the_flight_as_a_crash(tmp_path):
+    with running_plant(tmp_path) as plant:
+        links = connect(plant)
+        for vid in (1, 2, 3):
+            links.set_guided_nogps(vid)
+            links.arm(vid)
+        _stream(links, [1, 2, 3], 1.5, throttle=0.0)  # motors idle: it falls 0.2 m onto the ground
+        texts = [t for v in links.vehicles.values() for t in v.statustext]
+        stats = plant.stop()
+    assert stats["outcome"] == "crash"
+    assert any("CRASH" in t for t in texts), texts
+    assert stats["flight_ended_s"] - stats["flight_started_s"] < 0.5
+
+
+def test_payload_and_link_states_over_zenoh(tmp_path):
+    with running_plant(tmp_path) as plant:
+        with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
+            sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
+            deadline = time.monotonic() + 10
+            while (sub.payload is None or sub.links is None or sub.alive is None) and time.monotonic() < deadline:
+                time.sleep(0.02)
+            first = sub.payload.header.seq
+            time.sleep(0.5)
+            payload, links = sub.latest()
+            # a bad sample on the same key is counted and dropped
+            session.put(zenoh_link.keys().payload, b"not a sample")
+            time.sleep(0.2)
+            assert sub.bad_samples >= 1
+            assert sub.alive is True
+            sub.close()
+    np.testing.assert_allclose(payload.x0, [1.0, 4.8, 0.0])
+    assert payload.header.phase == zenoh_link.PHASE_HELD
+    assert 60 < payload.header.seq - first < 140  # ~200 Hz for 0.5 s
+    np.testing.assert_allclose(links.q, np.tile([0, 0, 1.0], (3, 1)))
+
+
+def test_fly_names_what_is_missing(tmp_path):
+    config = FlyConfig(system=SYSTEM, bind=("127.0.0.1", 0), zenoh_connect=(f"unixsock-stream/{tmp_path / 'none.sock'}",),
+                       connect_timeout_s=1.0, progress=False)
+    with pytest.raises(ConnectionTimeout) as info:
+        fly(config)
+    text = str(info.value)
+    assert "no HEARTBEAT from vehicle id(s) [1, 2, 3]" in text
+    assert "payload_sitl/payload" in text and "payload_sitl/links" in text
+
+
+def test_mavproxy_detects_every_vehicle(tmp_path):
+    mavproxy = Path(sys.executable).with_name("mavproxy.py")
+    if not mavproxy.exists():
+        pytest.skip("MAVProxy is not installed in this environment (pip install MAVProxy)")
+    with running_plant(tmp_path) as plant:
+        out = _run_mavproxy(mavproxy, plant, tmp_path)
+    for vid in (1, 2, 3):
+        assert f"Detected vehicle {vid}:1" in out, out
+
+
+def _run_mavproxy(mavproxy, plant, cwd) -> str:
+    """Run MAVProxy as a ground station on the plant's GCS port until it has seen every vehicle."""
+    proc = subprocess.Popen([sys.executable, str(mavproxy), f"--master=udpin:127.0.0.1:{plant.gcs_port}", "--daemon",
+                             "--non-interactive"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=cwd)
+    deadline = time.monotonic() + 20
+    seen = ""
+    while time.monotonic() < deadline and not all(f"Detected vehicle {v}:1" in seen for v in (1, 2, 3)):
+        ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+        if ready:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            seen += line
+    proc.terminate()
+    try:
+        proc.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+    return seen
+
