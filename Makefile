@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: test bench demo paper clean
+.PHONY: test bench demo demo-lockstep paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +17,15 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.timing
+	$(PY) -m bench.realtime
 	$(PY) -m bench.paper_example --out bench/results
+
+# The main job: start sitl-plant, fly the paper's figure-eight in real time, write runs/<date-time>/.
+demo: $(STAMP)
+	$(VENV)/bin/gcs demo
+
+demo-lockstep: $(STAMP)
+	$(VENV)/bin/gcs demo --lockstep
 
 paper: $(STAMP)
 	$(PY) -m bench.paper_example --out bench/results

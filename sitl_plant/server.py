@@ -324,7 +324,9 @@ class PlantServer:
         flying = self.phase == zenoh_link.PHASE_FLYING
         if flying and self._tick_sent_ns:
             prev = max(self._tick_sent_ns)
-            self.stats.ticks_without_setpoint += sum((prev, v.index) not in self._tick_answered for v in self.vehicles)
+            # a control period is missed when some armed vehicle got no setpoint computed from its state
+            self.stats.ticks_without_setpoint += int(any((prev, v.index) not in self._tick_answered
+                                                         for v in self.vehicles if v.armed))
         st = self.state
         s = self.system
         quats = rotation_to_quaternion(st.R)

@@ -1,0 +1,75 @@
+"""Real-time SITL over loopback: the demo flown several times, beside what the machine itself allows.
+
+Prints, in one run and side by side:
+- the baseline of this machine: a bare Python loop that only sleeps to a 200 Hz
+  schedule (no work at all), its lateness and the share of 5 ms periods it misses;
+- for each real-time demo (plant and ground controller as separate processes,
+  MAVLink/UDP and Zenoh on loopback, n = 3, 200 Hz): payload RMS over the last
+  10 s, loop latency (state time to setpoint arrival at the plant) p50/p99/max,
+  missed control periods, controller compute time;
+- medians over the runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gcs.demo import DemoConfig, run_demo
+from protocol.system import load_system
+
+
+def bare_loop_baseline(seconds: float = 10.0, period_s: float = 0.005) -> dict:
+    late = []
+    next_t = time.monotonic()
+    for _ in range(int(seconds / period_s)):
+        next_t += period_s
+        delay = next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        late.append((time.monotonic() - next_t) * 1e3)
+    a = np.array(late)
+    return {"lateness_p50_ms": float(np.percentile(a, 50)), "lateness_p99_ms": float(np.percentile(a, 99)),
+            "lateness_max_ms": float(a.max()), "missed_periods": int((a > period_s * 1e3).sum()), "periods": len(a)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument("--duration", type=float, default=20.0)
+    parser.add_argument("--out", type=Path, default=Path("bench/results/realtime"))
+    args = parser.parse_args(argv)
+    system = load_system("lee2014")
+    base = bare_loop_baseline()
+    print(f"machine baseline, bare 200 Hz sleep loop for 10 s: lateness p50 {base['lateness_p50_ms']:.3f} ms, "
+          f"p99 {base['lateness_p99_ms']:.2f} ms, max {base['lateness_max_ms']:.1f} ms, "
+          f"{base['missed_periods']} of {base['periods']} periods missed")
+    rows = []
+    for k in range(args.runs):
+        s = run_demo(DemoConfig(system=system, duration_s=args.duration, out=args.out / f"run{k}", plots=False,
+                                progress=False))
+        lat = s["loop_latency_ms"]
+        periods = int(args.duration * 200)
+        rows.append(dict(rms_mm=1e3 * s["payload_position_rms_m"], p50=lat["p50"], p99=lat["p99"], max=lat["max"],
+                         missed=s["missed_control_periods"], periods=periods, compute_p50=s["compute_ms"]["p50"],
+                         outcome=s["outcome"]))
+    print("| run | payload RMS last 10 s (mm) | latency p50 (ms) | p99 (ms) | max (ms) | missed periods | GCS compute p50 (ms) |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for k, r in enumerate(rows):
+        print(f"| {k} | {r['rms_mm']:.3f} | {r['p50']:.2f} | {r['p99']:.2f} | {r['max']:.0f} | "
+              f"{r['missed']} of {r['periods']} | {r['compute_p50']:.2f} |")
+    med = {key: float(np.median([r[key] for r in rows])) for key in ("rms_mm", "p50", "p99", "max", "missed", "compute_p50")}
+    print(f"| median | {med['rms_mm']:.3f} | {med['p50']:.2f} | {med['p99']:.2f} | {med['max']:.0f} | "
+          f"{med['missed']:.0f} | {med['compute_p50']:.2f} |")
+    print("targets: RMS <= 5 mm, p50 <= 1 ms, p99 <= 3 ms, no missed periods")
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "realtime.json").write_text(json.dumps({"baseline": base, "runs": rows, "median": med}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
