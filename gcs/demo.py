@@ -123,8 +123,26 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "compute_ms": result.compute_ms,
         "input_wait_ms": result.input_wait_ms,
         "plant_outcome": plant_stats.get("outcome"),
+        "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),
     })
     return summary
+
+
+def latency_breakdown(gcs_timeline, plant_timeline) -> dict | None:
+    """Split the loop latency (one monotonic clock on one machine) into its legs, p50/p99 each:
+    plant to ground controller (state sent to inputs complete), ground controller (inputs to
+    setpoints sent), ground controller to plant (sent to arrival)."""
+    gcs = {tick: (arrived, sent) for tick, arrived, sent in gcs_timeline}
+    legs = {"plant_to_gcs": [], "gcs_processing": [], "gcs_to_plant": []}
+    for tick, _, state_sent, arrival in plant_timeline:
+        if tick in gcs:
+            arrived, sent = gcs[tick]
+            legs["plant_to_gcs"].append((arrived - state_sent) / 1e6)
+            legs["gcs_processing"].append((sent - arrived) / 1e6)
+            legs["gcs_to_plant"].append((arrival - sent) / 1e6)
+    if not legs["plant_to_gcs"]:
+        return None
+    return {k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))} for k, v in legs.items()}
 
 
 def format_summary(summary: dict) -> str:
@@ -142,6 +160,10 @@ def format_summary(summary: dict) -> str:
         ("controller compute p50 / p99", f"{summary['compute_ms']['p50']:.2f} / {summary['compute_ms']['p99']:.2f} ms"),
         ("wait for inputs p50 / p99", f"{summary['input_wait_ms']['p50']:.2f} / {summary['input_wait_ms']['p99']:.2f} ms"),
     ]
+    legs = summary.get("latency_breakdown_ms")
+    if legs:
+        rows.append(("latency legs p50: plant->gcs / gcs / gcs->plant",
+                     " / ".join(f"{legs[k]['p50']:.2f}" for k in ("plant_to_gcs", "gcs_processing", "gcs_to_plant")) + " ms"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"  {k:<{width}}  {v}" for k, v in rows)
 

@@ -77,6 +77,7 @@ class FlightResult:
     bad_datagrams: int
     compute_ms: dict = field(default_factory=dict)
     input_wait_ms: dict = field(default_factory=dict)
+    timeline: list = field(default_factory=list)
 
 
 def fly(config: FlyConfig) -> FlightResult:
@@ -168,6 +169,7 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
     missed = saturated = slack = control_errors = cycles = 0
     compute = []
     input_wait = []  # ms from the newest Zenoh sample's arrival to the start of the computation
+    timeline = []  # (tick ms, inputs arrived ns, setpoints sent ns), monotonic clock
     outcome = "timeout"
     disarm_at = None
     next_progress = 0.0
@@ -246,6 +248,7 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
                 continue
             links.send_attitude_targets(ids, tick_ms, cmd.attitude, cmd.body_rate, normalized_from_thrust(s, cmd.thrust))
             compute.append((time.perf_counter_ns() - started) / 1e6)
+            timeline.append((tick_ms, max(inputs.payload_arrival_ns, inputs.links_arrival_ns), time.monotonic_ns()))
             # The reference and its feed-forward depend on time only: prepare the next tick's now,
             # off the path from state arrival to setpoint.
             if phase == zenoh_link.PHASE_FLYING:
@@ -288,4 +291,5 @@ def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResul
         bad_datagrams=links.endpoint.counters.bad_datagrams,
         compute_ms={"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)), "max": float(comp.max())},
         input_wait_ms={"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)), "max": float(wait.max())},
+        timeline=timeline,
     )

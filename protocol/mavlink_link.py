@@ -87,7 +87,10 @@ class UdpEndpoint:
         return self.sock.fileno()
 
     def send(self, message, address: tuple[str, int]) -> bytes:
-        data = message.pack(self.encoder)
+        return self.send_raw(message.pack(self.encoder), address)
+
+    def send_raw(self, data: bytes, address: tuple[str, int]) -> bytes:
+        """Send an already packed message (see ``message.pack(endpoint.encoder)``)."""
         try:
             self.sock.sendto(data, address)
         except OSError:

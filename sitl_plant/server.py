@@ -126,6 +126,7 @@ class PlantServer:
         self._applied = (np.zeros(n), np.zeros((n, 3)))
         self._step_index = 0
         self._flight_start_step = 0
+        self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
         self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
         self._tick_ns: list = []  # wall time of each telemetry tick
 
@@ -207,6 +208,8 @@ class PlantServer:
         if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
             self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
             self._tick_answered.add((tick, vehicle.index))
+            if (tick, vehicle.index) not in self._first_arrival:
+                self._first_arrival[(tick, vehicle.index)] = (sent, arrival_ns)
 
     # -- main loop -------------------------------------------------------------------
 
@@ -329,19 +332,23 @@ class PlantServer:
                                                          for v in self.vehicles if v.armed))
         st = self.state
         s = self.system
-        quats = rotation_to_quaternion(st.R)
-        # The state's time, for the loop latency: stamped just before the first message of this tick leaves.
         self._update_tensions()
+        # Build this tick's state messages first, then stamp the state time and send them back to
+        # back: the stamp marks when the state leaves the plant.
+        quats = rotation_to_quaternion(st.R)
+        addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
+        attitude = [(self.endpoints[i], mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]).pack(
+            self.endpoints[i].encoder), addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
+        payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
+        for endpoint, data, address in attitude:  # the ground controller's inputs first
+            endpoint.send_raw(data, address)
+        self._pub_payload.put(payload_bytes)
+        self._pub_links.put(link_bytes)
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
             self._tick_answered = {a for a in self._tick_answered if a[0] in self._tick_sent_ns}
-        addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
-        for i in range(s.n):  # the ground controller's critical input first
-            if self._due(i, ATTITUDE_QUATERNION_ID):
-                self.endpoints[i].send(mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]), addresses[i])
-        self._publish_zenoh()
         xi = vehicle_positions(s.attach, s.link_length, st)
         vi = vehicle_velocities(s.attach, s.link_length, st)
         for i, v in enumerate(self.vehicles):
@@ -370,14 +377,14 @@ class PlantServer:
             return True
         return False
 
-    def _publish_zenoh(self):
+    def _zenoh_samples(self) -> tuple[bytes, bytes]:
         st = self.state
         # From whole step counts, so that lockstep runs see bit-identical trajectory times.
         flight_time = 0.0 if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
         header = zenoh_link.Header(self.seq, self.sim_time, flight_time, self.phase)
         self.seq += 1
-        self._pub_payload.put(zenoh_link.encode_payload(header, st.x0, st.v0, st.R0, st.Omega0))
-        self._pub_links.put(zenoh_link.encode_links(header, st.q, st.omega, self.tension, self.slack_events))
+        return (zenoh_link.encode_payload(header, st.x0, st.v0, st.R0, st.Omega0),
+                zenoh_link.encode_links(header, st.q, st.omega, self.tension, self.slack_events))
 
     # -- report ----------------------------------------------------------------------
 
@@ -401,6 +408,7 @@ class PlantServer:
                 "max": float(lat.max()) if lat.size else None,
             },
             "physics_step_ms": _percentiles(self._step_ns, 1e-6),
+            "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
             "vehicles": [
                 {"id": v.system_id, "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
@@ -426,7 +434,9 @@ def run(config: PlantConfig) -> int:
     """Run the plant until SIGINT/SIGTERM or ``duration_s``; returns the process exit code."""
     import sys
 
-    sys.setswitchinterval(2e-4)  # let the receiver thread timestamp datagrams promptly
+    # Let the receiver thread take the GIL from the physics promptly to timestamp arrivals; shorter
+    # intervals cut the GCS-to-plant leg further but make physics ticks late more often.
+    sys.setswitchinterval(1e-4)
     server = PlantServer(config)
     signal.signal(signal.SIGINT, server.stop)
     signal.signal(signal.SIGTERM, server.stop)
