@@ -44,12 +44,23 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--connect-timeout", type=float, default=15.0, help="s to wait for vehicles and states")
     fly_p.add_argument("--tlog", default=None, help="write every MAVLink packet to this tlog")
     fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
+    fly_p.add_argument("--compensate", type=float, default=0.0, metavar="MS",
+                       help="known delay to predict the state over, ms (default 0)")
+    fly_p.add_argument("--input-wait", type=float, default=2.0, metavar="MS",
+                       help="how long a cycle waits for the rest of a tick's inputs, ms (default 2; "
+                            "use ~50 against a plant in lockstep)")
 
     demo = sub.add_parser("demo", help="start sitl-plant, fly the figure-eight, write a run folder")
     _common(demo)
     demo.add_argument("--lockstep", action="store_true", help="plant advances only when setpoints arrive (deterministic)")
     demo.add_argument("--out", default=None, help="run folder (default runs/<date-time>)")
     demo.add_argument("--no-plots", action="store_true")
+    demo.add_argument("--impair", default=None,
+                      help="link impairment, e.g. delay=20ms,jitter=5ms,loss=10%% (README: Link impairment)")
+    demo.add_argument("--initial-position", type=float, nargs=3, default=None, metavar=("N", "E", "D"),
+                      help="payload start, m NED (default the paper's 1 4.8 0)")
+    demo.add_argument("--compensate", type=float, default=None, metavar="MS",
+                      help="delay to predict over, ms (default: the impairment's mean delay down + up; 0 = off)")
     return parser
 
 
@@ -100,7 +111,8 @@ def _fly(args, system) -> int:
         system=system, trajectory=args.trajectory, duration_s=args.duration, control_rate_hz=args.control_rate,
         bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
-        feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet,
+        feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
+        input_wait_s=args.input_wait / 1e3,
     ))
     if args.log_npz and result.log is not None:
         result.log.save_npz(args.log_npz)
@@ -118,9 +130,18 @@ def _demo(args, system) -> int:
     out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
     print(f"gcs demo: {system.name}, {args.duration:g} s figure-eight, "
           f"{'lockstep' if args.lockstep else 'real time'}, run folder {out}")
+    from protocol.impairment import parse
+
+    try:
+        parse(args.impair, [int(v) for v in system.vehicle_ids])
+    except ValueError as exc:
+        print(f"gcs: --impair {exc}", file=sys.stderr)
+        return 2
     summary = run_demo(DemoConfig(system=system, system_name=args.system, duration_s=args.duration,
                                   lockstep=args.lockstep, out=out, plots=not args.no_plots,
-                                  feedforward=args.feedforward, progress=not args.quiet))
+                                  feedforward=args.feedforward, progress=not args.quiet, impair=args.impair,
+                                  initial_position=args.initial_position,
+                                  compensate_s=None if args.compensate is None else args.compensate / 1e3))
     print(format_summary(summary))
     print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', figures' if not args.no_plots else ''})")
     return 0 if summary["outcome"] == "landed" else 1

@@ -244,6 +244,7 @@ class Controller:
         for L in range(1, length + 1):
             F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference)
             if L == length:
+                self.last_payload_jets = (x, v, R, W)  # Taylor coefficients of the payload state, for prediction
                 return F_d, M_d, mu_d
             qj = q_jet[:L]
             mu = taylor.multiply(taylor.dot(qj, mu_d)[..., None], qj)  # (mui)
@@ -317,6 +318,7 @@ class Controller:
         # hat(q)^2 x = q (q.x) - x
         proj_dot = np.einsum("ij,ij->i", q, omega_d_dot)[:, None] * q - omega_d_dot
         inner = -k.k_q * e_q - k.k_omega * e_omega - q_omega_d[:, None] * q_dot - proj_dot
+        self.last_link_accel = project_tangent(q, inner)  # the closed-loop domega_i/dt (dotwif), for prediction
         u_perp = ml[:, None] * cross(q, inner) + m[:, None] * (a - qa[:, None] * q)
         u = u_par + u_perp
 

@@ -26,6 +26,9 @@ from .loop import FlyConfig, fly
 from .metrics import tracking_errors
 
 
+LOCKSTEP_INPUT_WAIT_S = 0.5  # the plant's own lockstep timeout
+
+
 @dataclass
 class DemoConfig:
     system: System
@@ -39,6 +42,9 @@ class DemoConfig:
     feedforward: str = "closed_loop"
     plant_args: tuple = ()
     progress: bool = True
+    impair: str | None = None      # link impairment applied by the plant (simulated time)
+    initial_position: tuple | None = None  # payload start, NED m (default: the plant's, the paper's)
+    compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
 
 
 def free_udp_port() -> int:
@@ -64,13 +70,20 @@ def run_demo(config: DemoConfig) -> dict:
            "--vehicle-ports", ports, "--zenoh-listen", endpoint, "--stats-file", str(stats_file), *config.plant_args]
     if config.lockstep:
         cmd.append("--lockstep")
+    if config.impair:
+        cmd += ["--impair", config.impair]
+    if config.initial_position is not None:
+        cmd += ["--initial-position", *(str(v) for v in config.initial_position)]
     plant_log = open(out / "plant.log", "w")
     plant = subprocess.Popen(cmd, stdout=plant_log, stderr=subprocess.STDOUT)
     try:
         fly_config = FlyConfig(
             system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", gcs_port),
             zenoh_connect=(endpoint,), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
-            progress=config.progress,
+            progress=config.progress, compensate_s=compensation_s(config),
+            # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
+            # keeps the run exact and deterministic; in real time a control period is all there is.
+            input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
         )
         result = fly(fly_config)
     finally:
@@ -95,8 +108,21 @@ def run_demo(config: DemoConfig) -> dict:
     return summary
 
 
+def compensation_s(config: DemoConfig) -> float:
+    """The delay to compensate, as given, or from the impairment: what the ground controller cannot
+    measure, i.e. the delay of its freshest input (the Zenoh samples) plus the uplink's (vehicle 1).
+    How far each vehicle's telemetry lags behind the payload samples is measured from time stamps."""
+    if config.compensate_s is not None:
+        return config.compensate_s
+    from protocol.impairment import parse
+
+    plan = parse(config.impair, [int(v) for v in config.system.vehicle_ids])
+    return plan.zenoh.delay + plan.link(int(config.system.vehicle_ids[0]), "up").delay
+
+
 def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
-    summary = {"outcome": result.outcome, "lockstep": config.lockstep, "duration_s": config.duration_s}
+    summary = {"outcome": result.outcome, "lockstep": config.lockstep, "duration_s": config.duration_s,
+               "impairment": plant_stats.get("impairment"), "compensated_delay_s": compensation_s(config)}
     if result.log is not None and result.log.t[-1] >= config.duration_s - 1e-6:
         start = max(0.0, config.duration_s - 10.0)
         e = tracking_errors(result.log, start, config.duration_s)
@@ -124,6 +150,9 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "input_wait_ms": result.input_wait_ms,
         "plant_outcome": plant_stats.get("outcome"),
         "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),
+        "input_events": result.events,
+        "input_counters": result.counters,
+        "vehicle_setpoint_timeouts": [v["setpoint_timeouts"] for v in vehicles],
     })
     return summary
 

@@ -31,6 +31,8 @@ from protocol.system import System, normalized_from_thrust
 
 from .control import ControlError, Controller
 from .metrics import FlightLog
+from .inputs import InputHealth, links_from_vehicles
+from .predictor import align_vehicles, predict
 from .trajectory import Hover, ReturnToRest, Then, named
 from .vehicles import VehicleError, VehicleLinks
 
@@ -38,6 +40,7 @@ log = logging.getLogger("gcs")
 
 
 POSITION_RATE_HZ = 50.0
+GAP_INPUT_WAIT_S = 0.002
 
 
 class ConnectionTimeout(RuntimeError):
@@ -61,6 +64,11 @@ class FlyConfig:
     feedforward: str = "closed_loop"
     tlog_path: str | None = None
     progress: bool = True
+    compensate_s: float = 0.0      # known delay (state to ground controller to vehicle) to predict over
+    stale_after_s: float = 0.2     # an input this far behind the newest is flagged
+    max_input_age_s: float = 1.5   # no setpoint is computed from payload data older than this (dead reckoning
+                                   # spans shorter gaps; the vehicles' own 1 s failsafe takes over after)
+    input_wait_s: float = 0.002    # how long a cycle waits for the rest of a tick's inputs
 
 
 @dataclass
@@ -78,6 +86,8 @@ class FlightResult:
     compute_ms: dict = field(default_factory=dict)
     input_wait_ms: dict = field(default_factory=dict)
     timeline: list = field(default_factory=list)
+    events: list = field(default_factory=list)      # (flight time, text): inputs going stale and fresh
+    counters: dict = field(default_factory=dict)
 
 
 def fly(config: FlyConfig) -> FlightResult:
@@ -140,9 +150,8 @@ def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
             log.warning("vehicle %d did not confirm GUID_OPTIONS=8 (thrust as thrust); an ArduPilot "
                         "vehicle would read thrust as a climb rate", vid)
         links.set_guided_nogps(vid)
-    for vid in links.vehicles:
-        links.arm(vid, True)
-        log.info("vehicle %d armed in GUIDED_NOGPS", vid)
+    links.command_all(list(links.vehicles), mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
+    log.info("vehicles %s armed in GUIDED_NOGPS", list(links.vehicles))
 
 
 def _state(s: System, payload, link_sample, links: VehicleLinks) -> SystemState:
@@ -155,141 +164,267 @@ def _state(s: System, payload, link_sample, links: VehicleLinks) -> SystemState:
 
 
 def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResult:
-    s = config.system
-    ctrl = Controller(s, feedforward=config.feedforward)
-    base = named(config.trajectory) if config.trajectory != "hover" else None
-    stand = inputs.latest()[0].x0.copy()
-    if base is None:
-        base = Hover(position=tuple(stand + np.array([0.0, 0.0, -0.5])))
-    trajectory = base
-    end_s = config.duration_s
-    ending = False
-    rows = []
-    last_seq = -1
-    missed = saturated = slack = control_errors = cycles = 0
-    compute = []
-    input_wait = []  # ms from the newest Zenoh sample's arrival to the start of the computation
-    timeline = []  # (tick ms, inputs arrived ns, setpoints sent ns), monotonic clock
-    outcome = "timeout"
-    disarm_at = None
-    next_progress = 0.0
-    ids = [int(v) for v in s.vehicle_ids]
-    vehicles = [links.vehicles[v] for v in ids]
-    last_sample_ns = time.monotonic_ns()
-    period = 1.0 / config.control_rate_hz
-    ahead = None  # (reference, feed-forward, trajectory) prepared for the next tick
+    return FlightLoop(config, links, inputs, wake).run()
 
-    def begin_return(at_s: float):
-        nonlocal trajectory, ending, disarm_at
-        back = ReturnToRest(trajectory.at(at_s), tuple(stand), config.return_s)
-        trajectory = Then(trajectory, back, at_s)
-        ending = True
-        disarm_at = at_s + config.return_s + config.hold_s
 
-    try:
-        while True:
-            ready, _, _ = select.select([links, wake], [], [], 0.05)
-            if wake in ready:
-                try:
-                    while wake.recv(4096):
-                        pass
-                except BlockingIOError:
+class FlightLoop:
+    """One flight's control cycles; see the module docstring for the sequence."""
+
+    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, wake):
+        self.config, self.links, self.inputs, self.wake = config, links, inputs, wake
+        s = self.system = config.system
+        self.ctrl = Controller(s, feedforward=config.feedforward)
+        self.stand = inputs.latest()[0].x0.copy()
+        self.trajectory = (Hover(position=tuple(self.stand + np.array([0.0, 0.0, -0.5])))
+                           if config.trajectory == "hover" else named(config.trajectory))
+        self.ids = [int(v) for v in s.vehicle_ids]
+        self.vehicles = [links.vehicles[v] for v in self.ids]
+        self.period = 1.0 / config.control_rate_hz
+        self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
+        self.ending = False
+        self.disarm_at = None
+        self.rows = []
+        self.last_payload_seq = -1
+        self.last_cycle_ms = -1
+        self.counts = dict(missed=0, saturated=0, slack=0, control_errors=0, cycles=0, fallback_cycles=0,
+                           dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0)
+        self.compute, self.input_wait, self.timeline = [], [], []
+        self.ahead = None  # (reference time, reference, feed-forward, trajectory) prepared for the next tick
+        self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
+        self.in_gap = False  # the last cycle had no payload sample
+        self.next_progress = 0.0
+
+    # -- inputs ----------------------------------------------------------------------
+
+    def _wait(self):
+        ready, _, _ = select.select([self.links, self.wake], [], [], 0.05)
+        if self.wake in ready:
+            try:
+                while self.wake.recv(4096):
                     pass
-            links.service()
-            payload, link_sample = inputs.latest()
-            if payload is None or link_sample is None or payload.header.seq <= last_seq:
-                if time.monotonic_ns() - last_sample_ns > 3e9:
-                    raise ConnectionTimeout("no new payload samples from the plant for 3 s")
-                continue
-            if link_sample.header.seq != payload.header.seq:
-                continue  # the other half of this tick is still on its way
-            tick_ms = int(round(payload.header.sim_time * 1000))
-            # Wait (briefly) for every vehicle's attitude of this tick; use the newest after 2 ms.
-            waited = time.monotonic_ns()
-            while any(v.attitude_time_ms < tick_ms for v in vehicles) and time.monotonic_ns() - waited < 2e6:
-                select.select([links], [], [], 0.0005)
-                links.service()
-            if last_seq >= 0:
-                missed += max(0, payload.header.seq - last_seq - 1)
-            last_seq = payload.header.seq
-            last_sample_ns = time.monotonic_ns()
-            phase = payload.header.phase
-            t = payload.header.flight_time
-            if phase == zenoh_link.PHASE_CRASHED:
-                outcome = "crashed"
-                break
-            if phase == zenoh_link.PHASE_LANDED:
-                outcome = "landed"
-                break
-            if not ending and t >= end_s:
-                begin_return(end_s)
-            if disarm_at is not None and t >= disarm_at:
-                for vid in ids:
-                    try:
-                        links.arm(vid, False)
-                    except VehicleError as exc:
-                        log.error("%s", exc)
-                disarm_at = None
-                continue
-            if disarm_at is None and ending:
-                continue  # disarmed; waiting for the plant to report the landing
-            started = time.perf_counter_ns()
-            input_wait.append((time.monotonic_ns() - max(inputs.payload_arrival_ns, inputs.links_arrival_ns)) / 1e6)
-            try:
-                state = _state(s, payload, link_sample, links)
-                if ahead is not None and abs(ahead[0].t - t) < 1e-9 and ahead[2] is trajectory:
-                    reference, feedforward = ahead[0], ahead[1]
-                else:
-                    reference, feedforward = trajectory.at(t), None
-                cmd = ctrl.update(t, state, reference, feedforward)
-            except (StateError, ControlError) as exc:
-                control_errors += 1
-                log.error("no setpoint this cycle: %s", exc)
-                continue
-            links.send_attitude_targets(ids, tick_ms, cmd.attitude, cmd.body_rate, normalized_from_thrust(s, cmd.thrust))
-            compute.append((time.perf_counter_ns() - started) / 1e6)
-            timeline.append((tick_ms, max(inputs.payload_arrival_ns, inputs.links_arrival_ns), time.monotonic_ns()))
-            # The reference and its feed-forward depend on time only: prepare the next tick's now,
-            # off the path from state arrival to setpoint.
-            if phase == zenoh_link.PHASE_FLYING:
-                upcoming = trajectory.at(t + period)
-                ahead = (upcoming, ctrl.link_feedforward(upcoming) if ctrl.feedforward != "zero" else None, trajectory)
-            cycles += 1
-            saturated += bool(cmd.thrust_saturated.any())
-            slack += bool(cmd.tension_not_positive.any())
-            if phase == zenoh_link.PHASE_FLYING:
-                rows.append(dict(t=t, x0=state.x0, x0_des=reference.position, R0=state.R0, R0_des=reference.attitude,
-                                 q=state.q, q_des=cmd.q_d, R=state.R, R_des=cmd.attitude, thrust=cmd.thrust,
-                                 moment=None, tension=link_sample.tension))
-            if config.progress and t >= next_progress:
-                next_progress = t + 1.0
-                err = np.linalg.norm(state.x0 - reference.position)
-                print(f"\r  t = {t:6.2f} s  {zenoh_link.PHASE_NAMES[phase]:8s}  payload error {err * 100:7.2f} cm  "
-                      f"setpoints {links.setpoints_sent}", end="", file=sys.stderr, flush=True)
-    except KeyboardInterrupt:
-        outcome = "interrupted"
-        log.warning("interrupted: returning to the stand is skipped; disarming")
-        for vid in ids:
-            try:
-                links.arm(vid, False)
-            except VehicleError as exc:
-                log.error("%s", exc)
-    if config.progress:
-        print(file=sys.stderr)
-    comp = np.array(compute) if compute else np.zeros(1)
-    wait = np.array(input_wait) if input_wait else np.zeros(1)
-    return FlightResult(
-        log=FlightLog.from_rows(rows) if rows else None,
-        outcome=outcome,
-        setpoints_sent=links.setpoints_sent,
-        cycles=cycles,
-        missed_samples=missed,
-        saturated_cycles=saturated,
-        slack_command_cycles=slack,
-        control_errors=control_errors,
-        bad_zenoh_samples=inputs.bad_samples,
-        bad_datagrams=links.endpoint.counters.bad_datagrams,
-        compute_ms={"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99)), "max": float(comp.max())},
-        input_wait_ms={"p50": float(np.percentile(wait, 50)), "p99": float(np.percentile(wait, 99)), "max": float(wait.max())},
-        timeline=timeline,
-    )
+            except BlockingIOError:
+                pass
+        self.links.service()
+
+    def _times(self, payload, link_sample) -> dict:
+        times = {"payload": payload.header.sim_time, "links": link_sample.header.sim_time}
+        for vid, v in zip(self.ids, self.vehicles):
+            times[f"vehicle {vid}"] = v.attitude_time_ms / 1000.0
+        return times
+
+    def _complete_tick(self, payload):
+        """Give the rest of this tick (links, attitudes) up to ``input_wait_s`` to arrive.
+
+        Only vehicles whose telemetry kept up with the payload samples last cycle are waited
+        for: one that lags (a delayed link) will not catch up within the wait.
+        """
+        tick_ms = int(round(payload.header.sim_time * 1000))
+        waited = time.monotonic_ns()
+        limit = self.config.input_wait_s * 1e9
+        lag_limit_ms = 1000.0 * self.period
+        keeping_up = [v for v in self.vehicles if self.last_cycle_ms - v.attitude_time_ms < lag_limit_ms]
+        while time.monotonic_ns() - waited < limit:
+            link_sample = self.inputs.latest()[1]
+            if link_sample.header.seq >= payload.header.seq and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
+                return
+            select.select([self.links, self.wake], [], [], 0.0005)
+            self.links.service()
+
+    def _await_payload(self, tick_ms: int) -> bool:
+        """Wait for the payload sample of ``tick_ms``; True if a new one came.
+
+        Up to ``input_wait_s`` while samples have been arriving, but only ``GAP_INPUT_WAIT_S``
+        once a gap has begun (the last cycle went without one): nothing is coming then.
+        """
+        limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if self.in_gap else self.config.input_wait_s
+        waited = time.monotonic_ns()
+        while time.monotonic_ns() - waited < limit * 1e9:
+            payload = self.inputs.latest()[0]
+            if payload.header.seq > self.last_payload_seq and int(round(payload.header.sim_time * 1000)) >= tick_ms:
+                return True
+            select.select([self.wake], [], [], 0.0005)
+        return False
+
+    # -- the loop --------------------------------------------------------------------
+
+    def run(self) -> FlightResult:
+        outcome = "timeout"
+        last_input_ns = time.monotonic_ns()
+        try:
+            while True:
+                self._wait()
+                payload, link_sample = self.inputs.latest()
+                # a tick is commanded once: a payload sample of a tick already commanded is only stored
+                new_payload = (payload.header.seq > self.last_payload_seq
+                               and int(round(payload.header.sim_time * 1000)) > self.last_cycle_ms)
+                newest_attitude_ms = max(v.attitude_time_ms for v in self.vehicles)
+                new_attitude = newest_attitude_ms > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000)))
+                if not new_payload and new_attitude:
+                    # Vehicles report a newer tick than the payload: give its payload sample a moment.
+                    new_payload = self._await_payload(newest_attitude_ms)
+                    payload, link_sample = self.inputs.latest()
+                if not new_payload and not new_attitude:
+                    if time.monotonic_ns() - last_input_ns > 3e9:
+                        raise ConnectionTimeout("no new payload samples or vehicle telemetry from the plant for 3 s")
+                    continue
+                last_input_ns = time.monotonic_ns()
+                if new_payload:
+                    self._complete_tick(payload)
+                    payload, link_sample = self.inputs.latest()
+                    if self.last_payload_seq >= 0:
+                        self.counts["missed"] += max(0, payload.header.seq - self.last_payload_seq - 1)
+                    self.last_payload_seq = payload.header.seq
+                    state_ms = int(round(payload.header.sim_time * 1000))
+                else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
+                    self.counts["fallback_cycles"] += 1
+                    state_ms = newest_attitude_ms
+                self.in_gap = not new_payload
+                phase = payload.header.phase
+                if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
+                    outcome = "crashed" if phase == zenoh_link.PHASE_CRASHED else "landed"
+                    break
+                # Flight time of the state used: the payload sample's (exact, from the plant's step count),
+                # moved on by how far the vehicles' tick is past it in a cycle without a payload sample.
+                t = payload.header.flight_time
+                if not new_payload:
+                    t += state_ms / 1000.0 - payload.header.sim_time
+                ages = self.health.update(self._times(payload, link_sample), t)
+                if self._end_sequence(t):
+                    continue
+                self._cycle(t, state_ms, payload, link_sample, ages, phase)
+        except KeyboardInterrupt:
+            outcome = "interrupted"
+            log.warning("interrupted: disarming now, without the return to the stand")
+            self._disarm_all()
+        if self.config.progress:
+            print(file=sys.stderr)
+        return self._result(outcome)
+
+    def _end_sequence(self, t: float) -> bool:
+        """Switch to the return at the end of the trajectory; disarm over the stand. True: no command this cycle."""
+        if not self.ending and t >= self.config.duration_s:
+            at = self.config.duration_s
+            self.trajectory = Then(self.trajectory, ReturnToRest(self.trajectory.at(at), tuple(self.stand),
+                                                                 self.config.return_s), at)
+            self.ending = True
+            self.disarm_at = at + self.config.return_s + self.config.hold_s
+        if self.disarm_at is not None and t >= self.disarm_at:
+            self._disarm_all()
+            self.disarm_at = None
+            return True
+        return self.ending and self.disarm_at is None  # disarmed: waiting for the plant to report the landing
+
+    def _disarm_all(self):
+        try:
+            self.links.command_all(self.ids, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, what="disarm")
+        except VehicleError as exc:
+            log.error("%s", exc)
+
+    def _state(self, payload, link_sample, ages) -> SystemState:
+        q, omega = link_sample.q, link_sample.omega
+        cfg = self.config
+        if (ages["links"] > cfg.stale_after_s and ages["payload"] <= cfg.stale_after_s
+                and all(v.position is not None for v in self.vehicles)):
+            # Link samples are missing but the payload is not: the vehicles' own positions give the links.
+            q, omega = links_from_vehicles(self.system, payload, np.array([v.position for v in self.vehicles]),
+                                           np.array([v.velocity for v in self.vehicles]))
+            self.counts["reconstructed_links"] += 1
+        return SystemState(
+            x0=payload.x0, v0=payload.v0, R0=payload.R0, Omega0=payload.Omega0, q=q, omega=omega,
+            R=np.array([v.attitude for v in self.vehicles]), Omega=np.array([v.body_rate for v in self.vehicles]),
+        )
+
+    def _cycle(self, t, state_ms, payload, link_sample, ages, phase):
+        cfg = self.config
+        started = time.perf_counter_ns()
+        self.input_wait.append((time.monotonic_ns() - max(self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns)) / 1e6)
+        fresh = [i for i, vid in enumerate(self.ids) if ages[f"vehicle {vid}"] <= cfg.max_input_age_s]
+        gap = ages["payload"] > 0.5 * self.period  # this tick's payload sample is missing
+        dead_reckoning = gap and self.estimate is not None
+        if ages["payload"] > cfg.max_input_age_s or not fresh:
+            self.counts["withheld_setpoints"] += len(self.ids)
+            return
+        try:
+            measured = self._state(payload, link_sample, ages)
+            if dead_reckoning:
+                # No payload sample for this tick: carry the last estimate on along the closed-loop
+                # model, one control period at a time, with the vehicles' measured attitudes.
+                # (The vehicles' positions cannot stand in: with links near vertical they do not
+                # determine the payload's horizontal position.)
+                base_t, base = self.estimate
+                now = predict(self.ctrl, base.replace(R=measured.R, Omega=measured.Omega), self.trajectory.at(base_t),
+                              t - base_t)
+                self.counts["dead_reckoning_cycles"] += 1
+            else:
+                # Vehicles' attitudes brought up to the payload sample's time (their lag is measured),
+                # then the whole state over the payload sample's own age.
+                lag = np.array([ages[f"vehicle {vid}"] - ages["payload"] for vid in self.ids])
+                now = align_vehicles(measured, lag)
+                if ages["payload"] > 0:
+                    now = predict(self.ctrl, now, self.trajectory.at(t - ages["payload"]), ages["payload"])
+            self.estimate = (t, now)
+            # The known delay still to come: the command computed now acts that much later.
+            state = predict(self.ctrl, now, self.trajectory.at(t), cfg.compensate_s) if cfg.compensate_s > 0 else now
+            t_ref = t + cfg.compensate_s
+            ahead = self.ahead
+            if ahead is not None and abs(ahead[0] - t_ref) < 1e-9 and ahead[3] is self.trajectory:
+                reference, feedforward = ahead[1], ahead[2]
+            else:
+                reference, feedforward = self.trajectory.at(t_ref), None
+            cmd = self.ctrl.update(t_ref, state, reference, feedforward)
+        except (StateError, ControlError) as exc:
+            self.counts["control_errors"] += 1
+            log.error("no setpoint this cycle: %s", exc)
+            return
+        send = [self.ids[i] for i in fresh]
+        self.counts["withheld_setpoints"] += len(self.ids) - len(send)
+        self.timeline.append((state_ms, max(self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns), time.monotonic_ns()))
+        idx = np.array(fresh)
+        self.links.send_attitude_targets(send, state_ms, cmd.attitude[idx], cmd.body_rate[idx],
+                                         normalized_from_thrust(self.system, cmd.thrust)[idx])
+        self.compute.append((time.perf_counter_ns() - started) / 1e6)
+        self.last_cycle_ms = state_ms
+        self.counts["cycles"] += 1
+        self.counts["saturated"] += bool(cmd.thrust_saturated.any())
+        self.counts["slack"] += bool(cmd.tension_not_positive.any())
+        if phase == zenoh_link.PHASE_FLYING:
+            # the reference and feed-forward of the next tick depend on time only: prepare them now
+            upcoming_t = t_ref + self.period
+            upcoming = self.trajectory.at(upcoming_t)
+            ff = self.ctrl.link_feedforward(upcoming) if self.ctrl.feedforward != "zero" else None
+            self.ahead = (upcoming_t, upcoming, ff, self.trajectory)
+            at_t = reference if t_ref == t else self.trajectory.at(t)  # log against the reference of the state's own time
+            self.rows.append(dict(t=t, x0=measured.x0, x0_des=at_t.position, R0=measured.R0, R0_des=at_t.attitude,
+                                  q=measured.q, q_des=cmd.q_d, R=measured.R, R_des=cmd.attitude, thrust=cmd.thrust,
+                                  moment=None, tension=link_sample.tension))
+        if cfg.progress and t >= self.next_progress:
+            self.next_progress = t + 1.0
+            err = np.linalg.norm(payload.x0 - self.trajectory.at(t).position)
+            print(f"\r  t = {t:6.2f} s  {zenoh_link.PHASE_NAMES[phase]:8s}  payload error {err * 100:7.2f} cm  "
+                  f"setpoints {self.links.setpoints_sent}", end="", file=sys.stderr, flush=True)
+
+    def _result(self, outcome) -> FlightResult:
+        def pct(values):
+            a = np.array(values) if values else np.zeros(1)
+            return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+        c = self.counts
+        return FlightResult(
+            log=FlightLog.from_rows(self.rows) if self.rows else None,
+            outcome=outcome,
+            setpoints_sent=self.links.setpoints_sent,
+            cycles=c["cycles"],
+            missed_samples=c["missed"],
+            saturated_cycles=c["saturated"],
+            slack_command_cycles=c["slack"],
+            control_errors=c["control_errors"],
+            bad_zenoh_samples=self.inputs.bad_samples,
+            bad_datagrams=self.links.endpoint.counters.bad_datagrams,
+            compute_ms=pct(self.compute),
+            input_wait_ms=pct(self.input_wait),
+            timeline=self.timeline,
+            events=self.health.events,
+            counters={**{k: v for k, v in c.items() if k not in ("missed", "saturated", "slack", "control_errors", "cycles")},
+                      "stale_zenoh_samples": self.inputs.stale_samples,
+                      "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles)},
+        )

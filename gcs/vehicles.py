@@ -44,6 +44,7 @@ class VehicleTelemetry:
     attitude_arrival_ns: int = 0
     position: np.ndarray | None = None  # (3,) m NED
     velocity: np.ndarray | None = None
+    position_time_ms: int = -1
     acks: dict = field(default_factory=dict)  # command id -> (result, arrival ns)
     params: dict = field(default_factory=dict)
     statustext: list = field(default_factory=list)
@@ -103,8 +104,12 @@ class VehicleLinks:
             v.attitude, v.body_rate = attitude, rate
             v.attitude_time_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
         elif kind == "LOCAL_POSITION_NED":
+            if msg.time_boot_ms <= v.position_time_ms:
+                v.stale_samples += 1
+                return
             v.position = np.array([msg.x, msg.y, msg.z])
             v.velocity = np.array([msg.vx, msg.vy, msg.vz])
+            v.position_time_ms = int(msg.time_boot_ms)
         elif kind == "COMMAND_ACK":
             v.acks[int(msg.command)] = (int(msg.result), rx.arrival_ns)
         elif kind == "PARAM_VALUE":
@@ -137,6 +142,32 @@ class VehicleLinks:
                 time.sleep(0.002)
         raise VehicleError(f"vehicle {system_id}: no COMMAND_ACK for command {command} after {retries + 1} tries")
 
+    def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = 1.0,
+                    retries: int = 3) -> None:
+        """Send one COMMAND_LONG to every vehicle at once, then collect the acks, resending to the silent ones.
+
+        For arming and disarming a team together: one at a time, a delayed link would leave the
+        first vehicles disarmed while the last still carry the payload.
+        """
+        pending = set(system_ids)
+        for attempt in range(retries + 1):
+            sent = time.monotonic_ns()
+            for vid in pending:
+                self.endpoint.send(command_long(vid, command, *params, confirmation=attempt), self.vehicles[vid].address)
+            deadline = time.monotonic() + timeout_s
+            while pending and time.monotonic() < deadline:
+                self.service()
+                for vid in list(pending):
+                    ack = self.vehicles[vid].acks.get(command)
+                    if ack is not None and ack[1] >= sent:
+                        if ack[0] != mavlink.MAV_RESULT_ACCEPTED:
+                            raise VehicleError(f"vehicle {vid} refused to {what}: {RESULT_NAMES.get(ack[0], ack[0])}")
+                        pending.discard(vid)
+                time.sleep(0.001)
+            if not pending:
+                return
+        raise VehicleError(f"vehicle(s) {sorted(pending)}: no COMMAND_ACK to {what} after {retries + 1} tries")
+
     def require(self, system_id: int, command: int, *params: float, what: str) -> None:
         result = self.command(system_id, command, *params)
         if result != mavlink.MAV_RESULT_ACCEPTED:
@@ -154,18 +185,19 @@ class VehicleLinks:
         self.require(system_id, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
                      what="arm" if arm else "disarm")
 
-    def set_param(self, system_id: int, name: str, value: float, timeout_s: float = 1.0) -> bool:
-        """PARAM_SET and wait for the PARAM_VALUE echo; False if the vehicle did not confirm."""
+    def set_param(self, system_id: int, name: str, value: float, timeout_s: float = 0.5, retries: int = 3) -> bool:
+        """PARAM_SET (retried) and wait for the PARAM_VALUE echo; False if the vehicle did not confirm."""
         v = self.vehicles[system_id]
         v.params.pop(name, None)
         msg = mavlink.MAVLink_param_set_message(system_id, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
-        self.endpoint.send(msg, v.address)
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self.service()
-            if name in v.params:
-                return math.isclose(v.params[name], value)
-            time.sleep(0.002)
+        for _ in range(retries + 1):
+            self.endpoint.send(msg, v.address)
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                self.service()
+                if name in v.params:
+                    return math.isclose(v.params[name], value)
+                time.sleep(0.002)
         return False
 
     # -- setpoints -------------------------------------------------------------------

@@ -115,3 +115,16 @@ def resting_state(n: int, x0=(0.0, 0.0, 0.0), R0=None) -> SystemState:
         R=np.tile(np.eye(3), (n, 1, 1)),
         Omega=np.zeros((n, 3)),
     )
+
+
+def link_rates_from_vehicles(attach, link_length, x0, v0, R0, Omega0, positions, velocities):
+    """Links reconstructed from vehicle positions ``(n, 3)`` and velocities: ``(q (n,3), omega (n,3))``.
+
+    ``q_i = (x0 + R0 rho_i - x_i) / |.|`` and ``omega_i = q_i x dq_i/dt`` with
+    ``l_i dq_i/dt = v0 + R0 (Omega0 x rho_i) - v_i`` (its part along q_i removed).
+    """
+    d = x0 + attach @ R0.T - positions
+    q = d / np.linalg.norm(d, axis=1, keepdims=True)
+    q_dot = (v0 + cross(Omega0, attach) @ R0.T - velocities) / link_length[:, None]
+    q_dot = q_dot - np.einsum("ij,ij->i", q, q_dot)[:, None] * q
+    return q, cross(q, q_dot)

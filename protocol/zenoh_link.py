@@ -180,6 +180,7 @@ class PlantStateSubscriber:
         self.payload_arrival_ns = 0
         self.links_arrival_ns = 0
         self.bad_samples = 0
+        self.stale_samples = 0  # duplicates and samples older than the newest held: dropped
         self.alive: bool | None = None
         self._subs = [
             session.declare_subscriber(k.payload, self._on_payload),
@@ -203,6 +204,9 @@ class PlantStateSubscriber:
             self.bad_samples += 1
             return
         with self._lock:
+            if self.payload is not None and decoded.header.seq <= self.payload.header.seq:
+                self.stale_samples += 1
+                return
             self.payload, self.payload_arrival_ns = decoded, time.monotonic_ns()
         self._poke()
 
@@ -215,6 +219,9 @@ class PlantStateSubscriber:
             self.bad_samples += 1
             return
         with self._lock:
+            if self.links is not None and decoded.header.seq <= self.links.header.seq:
+                self.stale_samples += 1
+                return
             self.links, self.links_arrival_ns = decoded, time.monotonic_ns()
         self._poke()
 

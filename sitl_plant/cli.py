@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file (replaces the defaults)")
     p.add_argument("--zenoh-prefix", default=zenoh_link.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
+    p.add_argument("--impair", default=None,
+                   help="link impairment in simulated time, e.g. delay=20ms,jitter=5ms,loss=10%% (see README)")
     p.add_argument("--stats-file", default=None, help="write counters and latency statistics here on exit (JSON)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -79,7 +81,15 @@ def main(argv=None) -> int:
         ground_down_m=args.ground,
         stats_file=args.stats_file,
         duration_s=args.duration,
+        impair=args.impair,
     )
+    try:
+        from protocol.impairment import parse
+
+        parse(args.impair, [int(v) for v in system.vehicle_ids])
+    except ValueError as exc:
+        print(f"sitl-plant: --impair {exc}", file=sys.stderr)
+        return 2
     return run(config)
 
 

@@ -19,9 +19,10 @@ its stand and slow; either way the state is then frozen and reported.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import logging
-import math
 import queue
 import select
 import signal
@@ -36,7 +37,7 @@ from protocol.geometry import rotation_to_quaternion
 from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
 from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
 from protocol.system import System, normalized_from_thrust, thrust_from_normalized
-from protocol import zenoh_link
+from protocol import impairment, zenoh_link
 
 from .autopilot import AttitudeSetpoint, attitude_moment
 from .dynamics import accelerations
@@ -47,6 +48,8 @@ from .vehicle import (
 )
 
 log = logging.getLogger("sitl_plant")
+
+LOCKSTEP_STRAGGLER_S = 0.02
 
 
 @dataclass
@@ -72,6 +75,7 @@ class PlantConfig:
     stand_radius_m: float = 0.1                      # a disarmed payload this close to its start has landed
     stats_file: str | None = None
     duration_s: float | None = None                  # stop after this much simulated time (None: until signalled)
+    impair: str | None = None                        # link impairment spec (protocol.impairment), in simulated time
 
 
 @dataclass
@@ -126,6 +130,18 @@ class PlantServer:
         self._applied = (np.zeros(n), np.zeros((n, 3)))
         self._step_index = 0
         self._flight_start_step = 0
+        plan = impairment.parse(config.impair, [int(v) for v in s.vehicle_ids])
+        self.impairment_plan = plan
+        active = not plan.is_null
+        ids = [int(v) for v in s.vehicle_ids]
+        self._uplinks = [impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 2 * i) for i, v in enumerate(ids)] if active else None
+        self._downlinks = [impairment.ImpairedLink(plan.link(v, "down"), plan.seed, 2 * i + 1) for i, v in enumerate(ids)] if active else None
+        self._zenoh_impaired = impairment.ImpairedLink(plan.zenoh, plan.seed, 10_000) if active else None
+        self._outgoing: list = []  # heap: (release sim time, order, kind, vehicle, data, address)
+        self._incoming: list = []  # heap: (release sim time, order, vehicle, ReceivedMessage)
+        self._order = itertools.count()
+        self._raw_setpoint_tick = [-1] * n  # newest stamp of a setpoint datagram that reached each socket
+        self._awaiting_tick: int | None = None  # lockstep: a payload sample of this tick was released to the GCS
         self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
         self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
         self._tick_ns: list = []  # wall time of each telemetry tick
@@ -190,24 +206,89 @@ class PlantServer:
                 i, data, address, arrival_ns = self._inbox.get_nowait()
             except queue.Empty:
                 return
-            endpoint, vehicle = self.endpoints[i], self.vehicles[i]
-            for rx in endpoint.decode(data, address, arrival_ns):
-                msg = rx.message
-                target = getattr(msg, "target_system", None)
-                if target not in (None, 0, vehicle.system_id):
-                    continue  # addressed to another vehicle
-                vehicle.gcs_address = address
-                before = vehicle.accepted
-                vehicle.handle(msg, self.sim_time, lambda m, a=address, e=endpoint: e.send(m, a))
-                if vehicle.accepted > before:
-                    self._record_latency(vehicle, arrival_ns)
+            for rx in self.endpoints[i].decode(data, address, arrival_ns):
+                if rx.message.get_type() == "SET_ATTITUDE_TARGET":
+                    stamp = int(rx.message.time_boot_ms)
+                    self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
+                    self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
+                if self._uplinks is None:
+                    self._handle(i, rx)
+                    continue
+                for release, item in self._uplinks[i].offer(rx, self.sim_time, self._flight_time()):
+                    if release <= self.sim_time + 1e-12:
+                        self._handle(i, item)
+                    else:
+                        heapq.heappush(self._incoming, (release, next(self._order), i, item))
+
+    def _handle(self, i, rx):
+        vehicle = self.vehicles[i]
+        msg = rx.message
+        target = getattr(msg, "target_system", None)
+        if target not in (None, 0, vehicle.system_id):
+            return  # addressed to another vehicle
+        vehicle.gcs_address = rx.address
+        before = vehicle.accepted
+        vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, m.pack(self.endpoints[i].encoder), a))
+        if vehicle.accepted > before:
+            self._record_latency(vehicle, rx.arrival_ns)
+
+    def _flight_time(self) -> float | None:
+        return None if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
+
+    def _send(self, i, data: bytes, address, state_tick_ms: int | None = None) -> None:
+        """A MAVLink packet from vehicle i, through its downlink impairment.
+
+        ``state_tick_ms``: the packet carries the state of that tick (ATTITUDE_QUATERNION),
+        which in lockstep the ground controller is then waited for to answer.
+        """
+        if self._downlinks is None:
+            self._release_mavlink(i, data, address, state_tick_ms)
+            return
+        for release, item in self._downlinks[i].offer(data, self.sim_time, self._flight_time()):
+            if release <= self.sim_time + 1e-12:
+                self._release_mavlink(i, item, address, state_tick_ms)
+            else:
+                heapq.heappush(self._outgoing, (release, next(self._order), "mavlink", (i, state_tick_ms), item, address))
+
+    def _release_mavlink(self, i, data, address, state_tick_ms):
+        self.endpoints[i].send_raw(data, address)
+        if state_tick_ms is not None:
+            self._awaiting_tick = max(self._awaiting_tick or -1, state_tick_ms)
+
+    def _put(self, which: str, data: bytes, tick_ms: int) -> None:
+        """A Zenoh sample ("payload" or "links"), through the Zenoh impairment."""
+        if self._zenoh_impaired is None:
+            self._release_sample(which, data, tick_ms)
+            return
+        for release, item in self._zenoh_impaired.offer(data, self.sim_time, self._flight_time()):
+            if release <= self.sim_time + 1e-12:
+                self._release_sample(which, item, tick_ms)
+            else:
+                heapq.heappush(self._outgoing, (release, next(self._order), which, tick_ms, item, None))
+
+    def _release_sample(self, which: str, data: bytes, tick_ms: int) -> None:
+        (self._pub_payload if which == "payload" else self._pub_links).put(data)
+        if which == "payload":
+            self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
+
+    def _flush(self) -> None:
+        """Deliver the delayed packets whose time has come, in both directions."""
+        now = self.sim_time + 1e-12
+        while self._incoming and self._incoming[0][0] <= now:
+            _, _, i, rx = heapq.heappop(self._incoming)
+            self._handle(i, rx)
+        while self._outgoing and self._outgoing[0][0] <= now:
+            _, _, kind, a, data, address = heapq.heappop(self._outgoing)
+            if kind == "mavlink":
+                self._release_mavlink(a[0], data, address, a[1])
+            else:
+                self._release_sample(kind, data, a)
 
     def _record_latency(self, vehicle, arrival_ns):
         tick = vehicle.setpoint.time_boot_ms
         sent = self._tick_sent_ns.get(tick)
         if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
             self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
-            self._tick_answered.add((tick, vehicle.index))
             if (tick, vehicle.index) not in self._first_arrival:
                 self._first_arrival[(tick, vehicle.index)] = (sent, arrival_ns)
 
@@ -224,9 +305,11 @@ class PlantServer:
                 t0 = time.perf_counter_ns()
                 self._tick()
                 self._tick_ns.append(time.perf_counter_ns() - t0)
-                if cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING:
-                    self._wait_for_setpoints()
-                    next_wall = time.monotonic()
+            self._flush()
+            if cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING and self._awaiting_tick is not None:
+                self._wait_for_setpoints(self._awaiting_tick)
+                next_wall = time.monotonic()
+            self._awaiting_tick = None
             t0 = time.perf_counter_ns()
             self._physics_step()
             if self.phase == zenoh_link.PHASE_FLYING:
@@ -246,16 +329,29 @@ class PlantServer:
                 if delay < -0.1:  # far behind (the machine stalled): resynchronize rather than sprint
                     next_wall = time.monotonic()
 
-    def _wait_for_setpoints(self):
-        """Lockstep: block until every vehicle has a setpoint computed from this tick's state."""
-        tick = int(round(self.sim_time * 1000))
+    def _wait_for_setpoints(self, tick: int):
+        """Lockstep: hold simulated time until the ground controller has answered the state of ``tick``.
+
+        Waits up to the lockstep timeout for the first setpoint computed from that
+        state, then at most ``LOCKSTEP_STRAGGLER_S`` for the other armed vehicles (the
+        ground controller sends a cycle's setpoints back to back, and sends none to a
+        vehicle whose data it holds too old). Counted on arrival at the sockets, before
+        any uplink impairment, so lost setpoints do not stall the simulation.
+        """
         deadline = time.monotonic() + self.config.lockstep_timeout_s
+        first_seen = None
         while not self._stop.is_set():
             self._process_inbox()
-            # A disarmed vehicle expects no setpoints (the flight is ending): do not wait for it.
-            if all(v.setpoint is not None and v.setpoint.time_boot_ms >= tick for v in self.vehicles if v.armed):
+            armed = [i for i, v in enumerate(self.vehicles) if v.armed]
+            answered = [i for i in armed if self._raw_setpoint_tick[i] >= tick]
+            if len(answered) == len(armed):
                 return
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if answered and first_seen is None:
+                first_seen = now
+            if first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S:
+                return
+            if now > deadline:
                 self.stats.lockstep_timeouts += 1
                 return
             time.sleep(0.0001)
@@ -316,7 +412,7 @@ class PlantServer:
 
     def _broadcast(self, severity, text):
         for i, v in enumerate(self.vehicles):
-            self.endpoints[i].send(statustext(severity, text), v.gcs_address or self.config.gcs_address)
+            self._send(i, statustext(severity, text).pack(self.endpoints[i].encoder), v.gcs_address or self.config.gcs_address)
 
     # -- outgoing telemetry ----------------------------------------------------------
 
@@ -337,14 +433,14 @@ class PlantServer:
         # back: the stamp marks when the state leaves the plant.
         quats = rotation_to_quaternion(st.R)
         addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
-        attitude = [(self.endpoints[i], mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]).pack(
+        attitude = [(i, mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]).pack(
             self.endpoints[i].encoder), addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
-        for endpoint, data, address in attitude:  # the ground controller's inputs first
-            endpoint.send_raw(data, address)
-        self._pub_payload.put(payload_bytes)
-        self._pub_links.put(link_bytes)
+        for i, data, address in attitude:  # the ground controller's inputs first
+            self._send(i, data, address, tick_ms)
+        self._put("payload", payload_bytes, tick_ms)
+        self._put("links", link_bytes, tick_ms)
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
@@ -352,19 +448,20 @@ class PlantServer:
         xi = vehicle_positions(s.attach, s.link_length, st)
         vi = vehicle_velocities(s.attach, s.link_length, st)
         for i, v in enumerate(self.vehicles):
-            address, e = addresses[i], self.endpoints[i]
-            v.check_timeout(self.sim_time, lambda m, e=e, a=address: e.send(m, a))
+            address, enc = addresses[i], self.endpoints[i].encoder
+            send = lambda m, i=i, a=address, enc=enc: self._send(i, m.pack(enc), a)
+            v.check_timeout(self.sim_time, send)
             if self._due(i, LOCAL_POSITION_NED_ID):
-                e.send(mavlink.MAVLink_local_position_ned_message(tick_ms, *xi[i], *vi[i]), address)
+                send(mavlink.MAVLink_local_position_ned_message(tick_ms, *xi[i], *vi[i]))
             if self._due(i, ATTITUDE_TARGET_ID) and v.setpoint is not None and v.armed:
                 sp = v.setpoint
-                e.send(mavlink.MAVLink_attitude_target_message(tick_ms, sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
-                                                               *sp.body_rate, sp.throttle), address)
+                send(mavlink.MAVLink_attitude_target_message(tick_ms, sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
+                                                             *sp.body_rate, sp.throttle))
             if self._due(i, HEARTBEAT_ID):
-                e.send(v.heartbeat(), address)
+                send(v.heartbeat())
             if self._due(i, SYS_STATUS_ID):
-                e.send(mavlink.MAVLink_sys_status_message(0, 0, 0, int(min(1000, 1000 * self.stats.overruns / max(1, self.stats.ticks))),
-                                                          16800, -1, -1, 0, 0, 0, 0, 0, 0), address)
+                send(mavlink.MAVLink_sys_status_message(0, 0, 0, int(min(1000, 1000 * self.stats.overruns / max(1, self.stats.ticks))),
+                                                        16800, -1, -1, 0, 0, 0, 0, 0, 0))
 
     def _due(self, i, message_id) -> bool:
         interval = self.vehicles[i].intervals_us.get(message_id, -1)
@@ -407,6 +504,7 @@ class PlantServer:
                 "p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "max": float(lat.max()) if lat.size else None,
             },
+            "impairment": self._impairment_report(),
             "physics_step_ms": _percentiles(self._step_ns, 1e-6),
             "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
@@ -417,6 +515,18 @@ class PlantServer:
                 for i, v in enumerate(self.vehicles)
             ],
         }
+
+    def _impairment_report(self) -> dict | None:
+        if self._uplinks is None:
+            return None
+        ids = [int(v) for v in self.system.vehicle_ids]
+        report = self.impairment_plan.as_dict(ids)
+        report["counters"] = {
+            **{f"vehicle {v} up": self._uplinks[i].counters.as_dict() for i, v in enumerate(ids)},
+            **{f"vehicle {v} down": self._downlinks[i].counters.as_dict() for i, v in enumerate(ids)},
+            "zenoh": self._zenoh_impaired.counters.as_dict(),
+        }
+        return report
 
     def _write_stats(self):
         if self.config.stats_file:

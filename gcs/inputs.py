@@ -1,0 +1,48 @@
+"""Freshness of the ground controller's inputs: every vehicle's telemetry, the payload and link samples.
+
+Ages are measured on the plant's clock: the newest time any input carries is
+"now", and each input's age is how far behind that it is. An input older than
+``stale_after_s`` is flagged (and unflagged when it is fresh again), with an
+event that says so.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.state import link_rates_from_vehicles
+
+log = logging.getLogger("gcs")
+
+
+@dataclass
+class InputHealth:
+    stale_after_s: float
+    names: list
+    stale: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)  # (flight time s, text)
+
+    def __post_init__(self):
+        self.stale = {name: False for name in self.names}
+
+    def update(self, times: dict, flight_time: float) -> dict:
+        """``times`` maps input name -> newest sample time (s, plant clock); returns name -> age (s)."""
+        now = max(times.values())
+        ages = {name: now - t for name, t in times.items()}
+        for name, age in ages.items():
+            stale = age > self.stale_after_s
+            if stale != self.stale[name]:
+                self.stale[name] = stale
+                text = f"{name} stale (no fresh data for {age * 1e3:.0f} ms)" if stale else f"{name} fresh again"
+                self.events.append((round(flight_time, 3), text))
+                log.warning("t=%.2f s: %s", flight_time, text)
+        return ages
+
+
+def links_from_vehicles(system, payload, positions: np.ndarray, velocities: np.ndarray):
+    """Link directions and rates reconstructed from the vehicles' own positions and velocities (NED)."""
+    return link_rates_from_vehicles(system.attach, system.link_length, payload.x0, payload.v0, payload.R0,
+                                    payload.Omega0, positions, velocities)

@@ -1,0 +1,52 @@
+"""Delay compensation: the state predicted forward to the time a command will act.
+
+With a known one-way delay d_down (state to ground controller) and d_up
+(setpoint to vehicle), a command computed from the state of time t acts at
+t + d_down + d_up. The controller's own closed-loop model gives the Taylor
+coefficients of the payload state (position, velocity, attitude, angular
+velocity to second order, from (ddotx0s), (dotW0s)) and the closed-loop link
+acceleration (dotwif); links and vehicles are advanced along their rates. The
+prediction is taken along that model, so it assumes the commands in flight are
+the ones the controller would give: true near the reference, where it matters.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.geometry import orthonormalize, project_tangent, so3_exp
+from protocol.state import SystemState
+
+from .control import Controller
+from .trajectory import ReferenceSample
+
+
+def align_vehicles(state: SystemState, lag_s: np.ndarray) -> SystemState:
+    """Bring each vehicle's attitude forward by its lag ``(n,)`` s behind the payload sample, along its rate."""
+    lag = np.maximum(np.asarray(lag_s, dtype=float), 0.0)
+    if not np.any(lag > 0):
+        return state
+    return state.replace(R=state.R @ so3_exp(lag[:, None] * state.Omega))
+
+
+def predict(controller: Controller, state: SystemState, reference: ReferenceSample, horizon_s: float) -> SystemState:
+    """``state`` advanced by ``horizon_s`` seconds along the controller's closed-loop model."""
+    if horizon_s <= 0:
+        return state
+    h = horizon_s
+    controller.update(reference.t, state, reference)  # fills the jets and link accelerations of this state
+    x, v, R, W = controller.last_payload_jets
+    powers = np.array([1.0, h, h * h])
+    x0 = powers @ x[:3]
+    v0 = powers @ v[:3]
+    R0 = orthonormalize(np.einsum("k,kab->ab", powers, R[:3]))
+    Omega0 = powers @ W[:3]
+    link_accel = controller.last_link_accel
+    omega = state.omega + h * link_accel
+    mid = state.omega + 0.5 * h * link_accel
+    q = np.einsum("nab,nb->na", so3_exp(h * mid), state.q)
+    return SystemState(
+        x0=x0, v0=v0, R0=R0, Omega0=Omega0, q=q, omega=project_tangent(q, omega),
+        R=state.R @ so3_exp(h * state.Omega), Omega=state.Omega,
+    )
+
