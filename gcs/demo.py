@@ -26,7 +26,7 @@ from .loop import FlyConfig, fly
 from .metrics import tracking_errors
 
 
-LOCKSTEP_INPUT_WAIT_S = 0.5  # the plant's own lockstep timeout
+LOCKSTEP_INPUT_WAIT_S = 0.1
 
 
 @dataclass

@@ -252,24 +252,31 @@ class PlantServer:
 
     def _release_mavlink(self, i, data, address, state_tick_ms):
         self.endpoints[i].send_raw(data, address)
-        if state_tick_ms is not None:
+        # A vehicle's state alone is answered only while no payload sample is on its way (a Zenoh gap):
+        # otherwise the ground controller rightly waits for that sample, and so would we.
+        if state_tick_ms is not None and not any(entry[2] == "payload" for entry in self._outgoing):
             self._awaiting_tick = max(self._awaiting_tick or -1, state_tick_ms)
 
-    def _put(self, which: str, data: bytes, tick_ms: int) -> None:
-        """A Zenoh sample ("payload" or "links"), through the Zenoh impairment."""
-        if self._zenoh_impaired is None:
-            self._release_sample(which, data, tick_ms)
-            return
-        for release, item in self._zenoh_impaired.offer(data, self.sim_time, self._flight_time()):
-            if release <= self.sim_time + 1e-12:
-                self._release_sample(which, item, tick_ms)
-            else:
-                heapq.heappush(self._outgoing, (release, next(self._order), which, tick_ms, item, None))
+    def _put(self, samples: tuple[bytes, bytes], tick_ms: int) -> None:
+        """This tick's (payload, links) Zenoh samples, through the Zenoh impairment.
 
-    def _release_sample(self, which: str, data: bytes, tick_ms: int) -> None:
-        (self._pub_payload if which == "payload" else self._pub_links).put(data)
-        if which == "payload":
-            self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
+        Both come from one source over one path, so they share one fate (delay, loss,
+        duplication): the ground controller never holds half a tick.
+        """
+        if self._zenoh_impaired is None:
+            self._release_samples(samples, tick_ms)
+            return
+        for release, item in self._zenoh_impaired.offer(samples, self.sim_time, self._flight_time()):
+            if release <= self.sim_time + 1e-12:
+                self._release_samples(item, tick_ms)
+            else:
+                heapq.heappush(self._outgoing, (release, next(self._order), "payload", tick_ms, item, None))
+
+    def _release_samples(self, samples: tuple[bytes, bytes], tick_ms: int) -> None:
+        payload, links = samples
+        self._pub_links.put(links)  # links first: when the payload sample arrives its tick is complete
+        self._pub_payload.put(payload)
+        self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
 
     def _flush(self) -> None:
         """Deliver the delayed packets whose time has come, in both directions."""
@@ -282,7 +289,7 @@ class PlantServer:
             if kind == "mavlink":
                 self._release_mavlink(a[0], data, address, a[1])
             else:
-                self._release_sample(kind, data, a)
+                self._release_samples(data, a)
 
     def _record_latency(self, vehicle, arrival_ns):
         tick = vehicle.setpoint.time_boot_ms
@@ -439,8 +446,7 @@ class PlantServer:
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         for i, data, address in attitude:  # the ground controller's inputs first
             self._send(i, data, address, tick_ms)
-        self._put("payload", payload_bytes, tick_ms)
-        self._put("links", link_bytes, tick_ms)
+        self._put((payload_bytes, link_bytes), tick_ms)
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]

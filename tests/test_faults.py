@@ -1,0 +1,131 @@
+"""Layer 5: latency, loss, blackouts, duplication and reordering, over real sockets and Zenoh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gcs.demo import DemoConfig, run_demo
+from gcs.metrics import tracking_errors
+from gcs.metrics import FlightLog
+from protocol.impairment import ImpairedLink, ImpairmentSpecError, parse
+from protocol.system import load_system
+
+SYSTEM = load_system("lee2014")
+START = (0.0, 4.2, -0.5)  # the figure-eight's own start, at rest (the paper's start is 1.27 m away)
+
+
+# -- the impairment model ------------------------------------------------------------
+
+
+def test_spec_scopes_units_and_overrides():
+    plan = parse("delay=20ms,jitter=5ms,loss=10%,down.loss=0.2,v2.up.loss=50%,zenoh.delay=0.01s,seed=7", [1, 2, 3])
+    assert plan.seed == 7
+    assert plan.link(1, "up").delay == pytest.approx(0.020) and plan.link(1, "up").jitter == pytest.approx(0.005)
+    assert plan.link(1, "up").loss == pytest.approx(0.10) and plan.link(1, "down").loss == pytest.approx(0.20)
+    assert plan.link(2, "up").loss == pytest.approx(0.50) and plan.link(2, "down").loss == pytest.approx(0.20)
+    assert plan.link(2, "up").delay == pytest.approx(0.020)
+    assert plan.zenoh.delay == pytest.approx(0.010) and plan.zenoh.loss == 0.0
+    assert parse("", [1]).is_null and parse(None).is_null
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("delay=fast", "expected a time"), ("loss=120%", "outside"), ("v7.loss=1%", "no vehicle with id 7"),
+    ("blackout=5", r"START\+LENGTH"), ("wobble=3", "unknown key"), ("loss", "key=value"), ("burst=0.5", "at least 1"),
+])
+def test_bad_specs_are_rejected_with_the_item_named(spec, message):
+    with pytest.raises(ImpairmentSpecError, match=message):
+        parse(spec, [1, 2, 3])
+
+
+def _run(link, count=20000, flight_time=None):
+    return [link.offer(i, 0.0, flight_time) for i in range(count)]
+
+
+def test_bernoulli_and_bursty_loss_rates():
+    bern = ImpairedLink(parse("loss=10%").link(1, "up"), 0, 0)
+    drops = np.array([len(o) == 0 for o in _run(bern)])
+    assert abs(drops.mean() - 0.10) < 0.01
+    ge = ImpairedLink(parse("loss=10%,burst=8").link(1, "up"), 0, 0)
+    drops = np.array([len(o) == 0 for o in _run(ge, 50000)])
+    edges = np.diff(np.r_[0, drops.astype(int), 0])
+    bursts = np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+    assert abs(drops.mean() - 0.10) < 0.02
+    assert 6.5 < bursts.mean() < 9.5  # mean burst length 8, where Bernoulli loss gives ~1.1
+
+
+def test_delay_jitter_duplicate_reorder_and_blackout():
+    link = ImpairedLink(parse("delay=20ms,jitter=5ms,duplicate=10%,reorder=10%,reorder_gap=30ms,blackout=1+2").link(1, "up"), 3, 0)
+    out = _run(link, 5000, flight_time=0.5)
+    delays = np.array([rel for o in out for rel, _ in o[:1]])
+    assert delays.min() >= 0.015 - 1e-12 and (delays <= 0.025 + 1e-12).mean() > 0.85
+    assert (delays > 0.04).mean() == pytest.approx(0.10, abs=0.02)  # reordered: held back 30 ms more
+    assert np.mean([len(o) == 2 for o in out]) == pytest.approx(0.10, abs=0.02)
+    assert all(len(link.offer(0, 0.0, flight_time=t)) == 0 for t in (1.0, 2.0, 2.99))
+    assert len(link.offer(0, 0.0, flight_time=3.0)) >= 1
+    assert link.counters.dropped_blackout == 3
+
+
+def test_impairment_is_reproducible_by_seed():
+    spec = parse("delay=20ms,jitter=5ms,loss=10%,burst=3,duplicate=5%,reorder=5%").link(1, "down")
+    a, b, c = (_run(ImpairedLink(spec, seed, 0), 2000) for seed in (1, 1, 2))
+    assert a == b and a != c
+
+
+# -- flying through faults (lockstep: deterministic and quick) ------------------------
+
+
+def _fly(tmp_path, name, duration, impair, **kw):
+    out = tmp_path / name
+    summary = run_demo(DemoConfig(system=SYSTEM, duration_s=duration, lockstep=True, out=out, plots=False,
+                                  progress=False, impair=impair, initial_position=START, **kw))
+    return summary, FlightLog.load_npz(out / "states.npz")
+
+
+def test_delay_jitter_and_loss_tracked_within_2cm_with_compensation(tmp_path):
+    summary, log = _fly(tmp_path, "delay", 15.0, "delay=20ms,jitter=5ms,loss=10%")
+    assert summary["outcome"] == "landed"
+    assert summary["compensated_delay_s"] == pytest.approx(0.020)
+    assert summary["payload_position_rms_m"] <= 0.02, summary
+    counters = summary["impairment"]["counters"]
+    for key in ("vehicle 1 up", "vehicle 3 down"):
+        c = counters[key]
+        assert 0.07 < c["dropped_loss"] / c["offered"] < 0.13, (key, c)
+        assert c["delayed"] == c["passed"]
+
+
+def test_one_vehicle_blackout_flagged_failsafe_and_recovered(tmp_path):
+    summary, log = _fly(tmp_path, "blackout", 13.0, "v2.blackout=5+2")
+    assert summary["outcome"] == "landed"  # no crash, every process alive to the end
+    flagged = [t for t, text in summary["input_events"] if text.startswith("vehicle 2 stale")]
+    assert flagged and 5.0 <= flagged[0] <= 5.5, summary["input_events"]
+    assert summary["vehicle_setpoint_timeouts"] == [0, 1, 0]  # its own failsafe engaged, the others' did not
+    assert any(text == "vehicle 2 fresh again" for _, text in summary["input_events"])
+    after = tracking_errors(log, 12.0, 13.0)  # within 5 s of the blackout's end
+    assert after.payload_position_max_m < 0.05, after
+
+
+def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
+    spec = "duplicate=10%,reorder=10%,reorder_gap=12ms,zenoh.duplicate=10%,zenoh.reorder=10%,zenoh.reorder_gap=12ms"
+    summary, log = _fly(tmp_path, "dupreorder", 6.0, spec)
+    assert summary["outcome"] == "landed"
+    assert np.all(np.diff(log.t) > 0)  # the ground station's state time only moves forward
+    c = summary["input_counters"]
+    assert c["stale_zenoh_samples"] > 10 and c["stale_vehicle_samples"] > 10  # old and repeated samples dropped
+    assert summary["setpoints_sent"] == 3 * summary["control_cycles"]  # one setpoint per vehicle per cycle
+    assert summary["setpoints_rejected"] == 0
+    # Still tracking (a reordered payload sample costs a dead-reckoned cycle, so not to the clean 0.3 mm).
+    assert tracking_errors(log, 4.0, 6.0).payload_position_max_m < 0.05
+
+
+def test_zenoh_payload_loss_for_one_second_is_flagged_and_recovered(tmp_path):
+    summary, log = _fly(tmp_path, "zenoh", 10.0, "zenoh.blackout=4+1")
+    assert summary["outcome"] == "landed"
+    events = summary["input_events"]
+    stale = [t for t, text in events if text.startswith("payload stale")]
+    fresh = [t for t, text in events if text == "payload fresh again"]
+    assert stale and 4.0 <= stale[0] <= 4.5 and fresh and 5.0 <= fresh[0] <= 5.1, events
+    assert summary["input_counters"]["dead_reckoning_cycles"] > 150
+    assert summary["vehicle_setpoint_timeouts"] == [0, 0, 0]  # the vehicles never lost their setpoints
+    after = tracking_errors(log, 8.0, 10.0)
+    assert after.payload_position_max_m < 0.05, after
