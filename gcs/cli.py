@@ -46,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
     fly_p.add_argument("--compensate", type=float, default=0.0, metavar="MS",
                        help="known delay to predict the state over, ms (default 0)")
-    fly_p.add_argument("--input-wait", type=float, default=2.0, metavar="MS",
-                       help="how long a cycle waits for the rest of a tick's inputs, ms (default 2; "
+    fly_p.add_argument("--input-wait", type=float, default=4.0, metavar="MS",
+                       help="how long a cycle waits for the rest of a tick's inputs, ms (default 4; "
                             "use ~50 against a plant in lockstep)")
 
     demo = sub.add_parser("demo", help="start sitl-plant, fly the figure-eight, write a run folder")

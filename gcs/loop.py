@@ -68,7 +68,7 @@ class FlyConfig:
     stale_after_s: float = 0.2     # an input this far behind the newest is flagged
     max_input_age_s: float = 1.5   # no setpoint is computed from payload data older than this (dead reckoning
                                    # spans shorter gaps; the vehicles' own 1 s failsafe takes over after)
-    input_wait_s: float = 0.002    # how long a cycle waits for the rest of a tick's inputs
+    input_wait_s: float = 0.004    # how long a cycle waits for the rest of a tick's inputs (under a 5 ms period)
 
 
 @dataclass
