@@ -9,13 +9,11 @@ ways) and the figures of the paper's Fig. 2 and Fig. 3.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
-import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

@@ -106,7 +106,7 @@ def fly(config: FlyConfig) -> FlightResult:
     try:
         _wait_for_everything(config, links, inputs)
         _set_up(config, links)
-        return _stream(config, links, inputs, wake_r)
+        return FlightLoop(config, links, inputs, wake_r).run()
     finally:
         inputs.close()
         session.close()
@@ -152,19 +152,6 @@ def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
         links.set_guided_nogps(vid)
     links.command_all(list(links.vehicles), mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
     log.info("vehicles %s armed in GUIDED_NOGPS", list(links.vehicles))
-
-
-def _state(s: System, payload, link_sample, links: VehicleLinks) -> SystemState:
-    vs = [links.vehicles[int(v)] for v in s.vehicle_ids]
-    return SystemState(
-        x0=payload.x0, v0=payload.v0, R0=payload.R0, Omega0=payload.Omega0,
-        q=link_sample.q, omega=link_sample.omega,
-        R=np.array([v.attitude for v in vs]), Omega=np.array([v.body_rate for v in vs]),
-    )
-
-
-def _stream(config: FlyConfig, links: VehicleLinks, inputs, wake) -> FlightResult:
-    return FlightLoop(config, links, inputs, wake).run()
 
 
 class FlightLoop:
