@@ -24,7 +24,7 @@ from .loop import FlyConfig, fly
 from .metrics import tracking_errors
 
 
-LOCKSTEP_INPUT_WAIT_S = 0.1
+LOCKSTEP_INPUT_WAIT_S = 0.5  # the plant's own lockstep timeout; this machine stalls for up to ~0.25 s
 
 
 @dataclass
