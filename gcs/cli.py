@@ -59,6 +59,18 @@ def build_parser() -> argparse.ArgumentParser:
                       help="link impairment, e.g. delay=20ms,jitter=5ms,loss=10%% (README: Link impairment)")
     demo.add_argument("--initial-position", type=float, nargs=3, default=None, metavar=("N", "E", "D"),
                       help="payload start, m NED (default the paper's 1 4.8 0)")
+    sweep = sub.add_parser("sweep", help="robustness map: the figure-eight over a grid of delay and loss")
+    sweep.add_argument("--system", default="lee2014")
+    sweep.add_argument("--delays", default="0,20,40,60,80,100", help="one-way delays, ms (default %(default)s)")
+    sweep.add_argument("--losses", default="0,10,20,30,40,50", help="loss rates, %% (default %(default)s)")
+    sweep.add_argument("--jitter", type=float, default=0.0, help="jitter, ms (default 0)")
+    sweep.add_argument("--duration", type=float, default=15.0, help="seconds of trajectory per cell (default 15)")
+    sweep.add_argument("--threshold", type=float, default=5.0, help="RMS limit for the margins, cm (default 5)")
+    sweep.add_argument("--workers", type=int, default=2, help="cells in parallel (default 2, the cores here)")
+    sweep.add_argument("--only", choices=["with", "without"], default=None, help="one compensation setting only")
+    sweep.add_argument("--out", default="runs/sweep")
+    sweep.add_argument("-v", "--verbose", action="store_true")
+
     demo.add_argument("--compensate", type=float, default=None, metavar="MS",
                       help="delay to predict over, ms (default: the impairment's mean delay down + up; 0 = off)")
     return parser
@@ -98,6 +110,8 @@ def main(argv=None) -> int:
     try:
         if args.command == "fly":
             return _fly(args, system)
+        if args.command == "sweep":
+            return _sweep(args)
         return _demo(args, system)
     except (ConnectionTimeout, VehicleError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
@@ -119,6 +133,24 @@ def _fly(args, system) -> int:
     print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
           f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
     return 0 if result.outcome == "landed" else 1
+
+
+def _sweep(args) -> int:
+    from pathlib import Path
+
+    from .sweep import SweepConfig, format_margins, run_sweep
+
+    compensation = {"with": (True,), "without": (False,), None: (True, False)}[args.only]
+    config = SweepConfig(system_name=args.system, delays_ms=tuple(int(x) for x in args.delays.split(",")),
+                         losses_pct=tuple(int(x) for x in args.losses.split(",")), jitter_ms=args.jitter,
+                         duration_s=args.duration, compensation=compensation, threshold_m=args.threshold / 100.0,
+                         workers=args.workers, out=Path(args.out))
+    cells = len(config.delays_ms) * len(config.losses_pct) * len(compensation)
+    print(f"gcs sweep: {cells} lockstep flights of {args.duration:g} s, {args.workers} at a time, into {args.out}/")
+    result = run_sweep(config)
+    print(format_margins(result))
+    print(f"map: {args.out}/robustness_map.png, cells: {args.out}/sweep.json")
+    return 0
 
 
 def _demo(args, system) -> int:

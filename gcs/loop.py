@@ -200,14 +200,15 @@ class FlightLoop:
         return times
 
     def _complete_tick(self, payload):
-        """Give the rest of this tick (links, attitudes) up to ``input_wait_s`` to arrive.
+        """Give the rest of this tick (links, attitudes) a moment to arrive once its payload sample has.
 
-        Only vehicles whose telemetry kept up with the payload samples last cycle are waited
-        for: one that lags (a delayed link) will not catch up within the wait.
+        They are sent before it, so at most ``GAP_INPUT_WAIT_S``: one that is not in by then was
+        lost or delayed, and waiting longer would only stall a plant in lockstep that holds it back.
+        Only vehicles whose telemetry kept up with the payload samples last cycle are waited for.
         """
         tick_ms = int(round(payload.header.sim_time * 1000))
         waited = time.monotonic_ns()
-        limit = self.config.input_wait_s * 1e9
+        limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) * 1e9
         lag_limit_ms = 1000.0 * self.period
         keeping_up = [v for v in self.vehicles if self.last_cycle_ms - v.attitude_time_ms < lag_limit_ms]
         while time.monotonic_ns() - waited < limit:

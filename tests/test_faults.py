@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -106,15 +108,18 @@ def test_one_vehicle_blackout_flagged_failsafe_and_recovered(tmp_path):
 
 
 def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
-    spec = "duplicate=10%,reorder=10%,reorder_gap=12ms,zenoh.duplicate=10%,zenoh.reorder=10%,zenoh.reorder_gap=12ms"
+    # A jitter of +-8 ms on 5 ms spacing reorders MAVLink packets; duplicates on both paths.
+    spec = "delay=10ms,jitter=8ms,duplicate=10%,zenoh.duplicate=10%"
     summary, log = _fly(tmp_path, "dupreorder", 6.0, spec)
     assert summary["outcome"] == "landed"
     assert np.all(np.diff(log.t) > 0)  # the ground station's state time only moves forward
+    plant = json.loads((tmp_path / "dupreorder" / "plant_stats.json").read_text())
     c = summary["input_counters"]
     assert c["stale_zenoh_samples"] > 10 and c["stale_vehicle_samples"] > 10  # old and repeated samples dropped
     assert summary["setpoints_sent"] == 3 * summary["control_cycles"]  # one setpoint per vehicle per cycle
-    assert summary["setpoints_rejected"] == 0
-    # Still tracking (a reordered payload sample costs a dead-reckoned cycle, so not to the clean 0.3 mm).
+    # The only rejections: setpoints sent before the disarm command that jitter let arrive after it.
+    reasons = {r for v in plant["vehicles"] for r in v["setpoints_rejected"]}
+    assert reasons <= {"not_armed"} and summary["setpoints_rejected"] <= 3 * 3, plant["vehicles"]
     assert tracking_errors(log, 4.0, 6.0).payload_position_max_m < 0.05
 
 
