@@ -200,23 +200,25 @@ class FlightLoop:
         return times
 
     def _complete_tick(self, payload):
-        """Give the rest of this tick (links, attitudes) a moment to arrive once its payload sample has.
+        """Give the rest of this tick (links, attitudes) up to ``input_wait_s`` to arrive.
 
-        They are sent before it, so at most ``GAP_INPUT_WAIT_S``: one that is not in by then was
-        lost or delayed, and waiting longer would only stall a plant in lockstep that holds it back.
-        Only vehicles whose telemetry kept up with the payload samples last cycle are waited for.
+        Only vehicles whose telemetry kept up with the payload samples last cycle are waited for:
+        one that lags (a delayed link) will not catch up within the wait.
         """
         tick_ms = int(round(payload.header.sim_time * 1000))
-        waited = time.monotonic_ns()
-        limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) * 1e9
+        deadline = time.monotonic_ns() + self.config.input_wait_s * 1e9
         lag_limit_ms = 1000.0 * self.period
         keeping_up = [v for v in self.vehicles if self.last_cycle_ms - v.attitude_time_ms < lag_limit_ms]
-        while time.monotonic_ns() - waited < limit:
+        while True:
+            # Read what is already here before looking at the clock: a stall of this process must not
+            # make it miss packets that arrived in time (it would make lockstep runs irreproducible).
+            self.links.service()
             link_sample = self.inputs.latest()[1]
             if link_sample.header.seq >= payload.header.seq and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
                 return
+            if time.monotonic_ns() >= deadline:
+                return
             select.select([self.links, self.wake], [], [], 0.0005)
-            self.links.service()
 
     def _await_payload(self, tick_ms: int) -> bool:
         """Wait for the payload sample of ``tick_ms``; True if a new one came.
@@ -225,13 +227,14 @@ class FlightLoop:
         once a gap has begun (the last cycle went without one): nothing is coming then.
         """
         limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if self.in_gap else self.config.input_wait_s
-        waited = time.monotonic_ns()
-        while time.monotonic_ns() - waited < limit * 1e9:
-            payload = self.inputs.latest()[0]
+        deadline = time.monotonic_ns() + limit * 1e9
+        while True:
+            payload = self.inputs.latest()[0]  # checked before the clock, as in _complete_tick
             if payload.header.seq > self.last_payload_seq and int(round(payload.header.sim_time * 1000)) >= tick_ms:
                 return True
+            if time.monotonic_ns() >= deadline:
+                return False
             select.select([self.wake], [], [], 0.0005)
-        return False
 
     # -- the loop --------------------------------------------------------------------
 

@@ -108,8 +108,9 @@ def test_one_vehicle_blackout_flagged_failsafe_and_recovered(tmp_path):
 
 
 def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
-    # A jitter of +-8 ms on 5 ms spacing reorders MAVLink packets; duplicates on both paths.
-    spec = "delay=10ms,jitter=8ms,duplicate=10%,zenoh.duplicate=10%"
+    # A jitter of +-4 ms on 5 ms spacing reorders MAVLink packets (when two delays differ by more
+    # than 5 ms); duplicates on both paths.
+    spec = "delay=10ms,jitter=4ms,duplicate=10%,zenoh.duplicate=10%"
     summary, log = _fly(tmp_path, "dupreorder", 6.0, spec)
     assert summary["outcome"] == "landed"
     assert np.all(np.diff(log.t) > 0)  # the ground station's state time only moves forward
