@@ -143,7 +143,7 @@ class VehicleLinks:
         raise VehicleError(f"vehicle {system_id}: no COMMAND_ACK for command {command} after {retries + 1} tries")
 
     def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = 1.0,
-                    retries: int = 3) -> None:
+                    retries: int = 6) -> None:
         """Send one COMMAND_LONG to every vehicle at once, then collect the acks, resending to the silent ones.
 
         For arming and disarming a team together: one at a time, a delayed link would leave the
