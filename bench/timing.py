@@ -1,7 +1,9 @@
 """Control-law and plant-step time per cycle for n = 3 ... 48 vehicles (``make bench``).
 
-Prints medians over repeated runs, side by side: the vectorized controller, the
-per-vehicle-loop implementation of the same law, and the plant's RKMK4 step.
+Prints medians over repeated runs, side by side: the controller as flown (the
+compiled kernel of :mod:`gcs.control_kernel`), the same law in vectorized numpy
+(its readable reference), the per-vehicle-loop implementation, and the plant's
+RKMK4 step.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
     for n in sizes:
         system = ring_system(n)
         ctrl = Controller(system)
+        ctrl_numpy = Controller(system, backend="numpy")
         naive = PerVehicleController(system)
         ref = trajectory.at(3.0)
         state = ctrl.reference_state(ref)
@@ -49,6 +52,7 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
         rows.append(dict(
             n=n,
             control_us=_median_us(lambda: ctrl.update(3.0, state, ref), repeats, calls),
+            numpy_us=_median_us(lambda: ctrl_numpy.update(3.0, state, ref), repeats, calls),
             per_vehicle_loop_us=_median_us(lambda: naive.update(3.0, state, ref), repeats, calls),
             reference_sample_us=_median_us(lambda: trajectory.at(3.0), repeats, calls),
             autopilot_us=_median_us(lambda: attitude_moment(system, state, setpoint), repeats, calls),
@@ -59,13 +63,15 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
 
 def format_table(rows: list[dict]) -> str:
     lines = [
-        "| n | control law (us) | per-vehicle loop (us) | loop / vectorized | plant step (us) | autopilot (us) | reference sample (us) |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| n | control law, compiled (us) | same, numpy (us) | per-vehicle loop (us) | numpy / compiled "
+        "| loop / compiled | plant step (us) | autopilot (us) | reference sample (us) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['n']} | {r['control_us']:.0f} | {r['per_vehicle_loop_us']:.0f} | "
-            f"{r['per_vehicle_loop_us'] / r['control_us']:.2f} | {r['plant_step_us']:.0f} | "
+            f"| {r['n']} | {r['control_us']:.0f} | {r['numpy_us']:.0f} | {r['per_vehicle_loop_us']:.0f} | "
+            f"{r['numpy_us'] / r['control_us']:.1f} | {r['per_vehicle_loop_us'] / r['control_us']:.1f} | "
+            f"{r['plant_step_us']:.0f} | "
             f"{r['autopilot_us']:.0f} | {r['reference_sample_us']:.0f} |"
         )
     return "\n".join(lines)

@@ -39,10 +39,11 @@ from protocol.geometry import E3, cross, hat, project_tangent
 from protocol.state import SystemState
 from protocol.system import ControllerGains, System
 
-from . import taylor
-from .trajectory import ReferenceSample
+from . import control_kernel, taylor
+from .trajectory import Hover, ReferenceSample
 
 Feedforward = Literal["closed_loop", "reference", "zero"]
+Backend = Literal["compiled", "numpy"]
 
 
 class ControlError(RuntimeError):
@@ -68,6 +69,10 @@ class Commands:
     omega_d : (n, 3), rad/s, desired link angular velocities used
     tension_d : (n,), N, commanded tension along the actual link, ``-q_i . mu_id``
     tension_not_positive : (n,), bool, ``tension_d <= 0`` (a cable would go slack)
+    payload_jets : (x0, v0, R0, Omega0) Taylor coefficients of the payload state along the
+        controller's closed-loop model, shapes (K, 3), (K, 3), (K, 3, 3), (K, 3); K = 3 with
+        closed-loop feed-forward, else 1 (what delay compensation predicts with)
+    link_accel : (n, 3), rad/s², the closed-loop link angular accelerations domega_i/dt (dotwif)
     """
 
     attitude: np.ndarray
@@ -83,6 +88,8 @@ class Commands:
     omega_d: np.ndarray
     tension_d: np.ndarray
     tension_not_positive: np.ndarray
+    payload_jets: tuple
+    link_accel: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,26 +125,43 @@ class Controller:
     system : System
     gains : ControllerGains, optional
         defaults to the gains of the system description.
-    feedforward : "reference" or "zero"
+    feedforward : "closed_loop", "reference" or "zero"
         how the derivatives of ``q_id`` and ``R_ic`` are obtained (module docstring).
+    backend : "compiled" or "numpy"
+        "compiled" (default) runs :mod:`gcs.control_kernel`, the same law in machine code;
+        "numpy" runs the methods below, the readable reference the kernel is tested against.
     """
 
-    def __init__(self, system: System, gains: ControllerGains | None = None, feedforward: Feedforward = "closed_loop"):
+    def __init__(self, system: System, gains: ControllerGains | None = None, feedforward: Feedforward = "closed_loop",
+                 backend: Backend = "compiled"):
         if feedforward not in ("closed_loop", "reference", "zero"):
             raise ValueError(f"feedforward must be 'closed_loop', 'reference' or 'zero', got {feedforward!r}")
+        if backend not in ("compiled", "numpy"):
+            raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
         self.system = system
         self.gains = gains if gains is not None else system.controller_gains
         self.feedforward = feedforward
+        self.backend = backend
         p = system.allocation
         # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant).
         self._allocation_pinv = p.T @ np.linalg.inv(p @ p.T)
         self._inertia_inv = np.linalg.inv(system.payload_inertia)
         self._ml = system.vehicle_mass * system.link_length
+        if backend == "compiled":
+            self._kernel = _CompiledLaw(self)
+            # Compile (or load from numba's cache) now, not in the first cycle of a flight.
+            hover = Hover(position=(0.0, 0.0, -1.0)).at(0.0)
+            try:
+                self.update(0.0, self.reference_state(hover), hover)
+            except ControlError:
+                pass  # compiled all the same; a degenerate system is reported where it is flown
 
     # -- feed-forward along the reference -------------------------------------------
 
     def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
         """Desired link directions and vehicle attitudes along the reference, with exact rates."""
+        if self.backend == "compiled":
+            return self._kernel.link_feedforward(reference)
         s = self.system
         n = s.n
         L = _LINK_JET
@@ -244,7 +268,7 @@ class Controller:
         for L in range(1, length + 1):
             F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference)
             if L == length:
-                self.last_payload_jets = (x, v, R, W)  # Taylor coefficients of the payload state, for prediction
+                self._payload_jets = (x, v, R, W)  # read by update(), which returns them
                 return F_d, M_d, mu_d
             qj = q_jet[:L]
             mu = taylor.multiply(taylor.dot(qj, mu_d)[..., None], qj)  # (mui)
@@ -271,6 +295,8 @@ class Controller:
             if the desired thrust of a vehicle vanishes (its attitude is then undefined)
             or a command is not finite.
         """
+        if self.backend == "compiled":
+            return self._kernel.update(t, state, reference, feedforward)
         s, k = self.system, self.gains
         m, ml = s.vehicle_mass, self._ml
         R0, W0 = state.R0, state.Omega0
@@ -318,7 +344,7 @@ class Controller:
         # hat(q)^2 x = q (q.x) - x
         proj_dot = np.einsum("ij,ij->i", q, omega_d_dot)[:, None] * q - omega_d_dot
         inner = -k.k_q * e_q - k.k_omega * e_omega - q_omega_d[:, None] * q_dot - proj_dot
-        self.last_link_accel = project_tangent(q, inner)  # the closed-loop domega_i/dt (dotwif), for prediction
+        link_accel = project_tangent(q, inner)  # the closed-loop domega_i/dt (dotwif), for prediction
         u_perp = ml[:, None] * cross(q, inner) + m[:, None] * (a - qa[:, None] * q)
         u = u_par + u_perp
 
@@ -349,7 +375,77 @@ class Controller:
             omega_d=omega_d,
             tension_d=tension_d,
             tension_not_positive=tension_d <= 0.0,
+            payload_jets=self._payload_jets,
+            link_accel=link_accel,
         )
+
+
+class _CompiledLaw:
+    """Calls :mod:`gcs.control_kernel` with a controller's constants; compiles (or loads) it at once.
+
+    Inputs are made C-contiguous float64 so that one compiled signature serves every call:
+    a new layout would mean a new compilation, seconds long, in the middle of a flight.
+    """
+
+    _MESSAGES = {
+        control_kernel.THRUST_VANISHED: "desired thrust vector vanished; the commanded attitude is undefined",
+        control_kernel.THRUST_PARALLEL_B1: "thrust direction parallel to the yaw reference b1; choose another b1",
+    }
+
+    def __init__(self, controller: "Controller"):
+        s, k = controller.system, controller.gains
+        c = np.ascontiguousarray
+        self._mode = {"closed_loop": control_kernel.CLOSED_LOOP, "reference": control_kernel.REFERENCE,
+                      "zero": control_kernel.ZERO}[controller.feedforward]
+        self._payload = (float(s.payload_mass), float(s.gravity), c(s.payload_inertia, dtype=float))
+        self._inertia_inv = c(controller._inertia_inv, dtype=float)
+        self._pinv = c(controller._allocation_pinv, dtype=float)
+        self._attach = c(s.attach, dtype=float)
+        self._vehicles = (c(s.vehicle_mass, dtype=float), c(s.link_length, dtype=float),
+                          c(s.yaw_reference, dtype=float))
+        self._max_thrust = c(np.broadcast_to(s.max_thrust, (s.n,)), dtype=float)
+        self._gains = tuple(float(g) for g in (k.k_x0, k.k_v0, k.k_R0, k.k_Omega0, k.k_q, k.k_omega))
+        self._zeros = np.zeros((s.n, 3))
+        self._zeros_attitude = np.zeros((s.n, 3, 3))
+
+    def _reference(self, reference: ReferenceSample):
+        c = np.ascontiguousarray
+        return (c(reference.position_jet, dtype=float), c(reference.attitude_jet, dtype=float),
+                c(reference.angular_velocity_jet, dtype=float))
+
+    def _check(self, status: int, t: float | None) -> None:
+        if status == control_kernel.OK:
+            return
+        if status == control_kernel.NOT_FINITE:
+            raise ControlError(f"non-finite command at t={t:.4f} s (state or reference out of range)")
+        raise ControlError(self._MESSAGES[status])
+
+    def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
+        m0, g, J0 = self._payload
+        status, q_d, omega_d, omega_d_dot, attitude, body_rate = control_kernel.link_feedforward(
+            *self._reference(reference), m0, g, J0, self._pinv, self._attach, *self._vehicles)
+        self._check(status, reference.t)
+        return LinkFeedforward(q_d=q_d, omega_d=omega_d, omega_d_dot=omega_d_dot, attitude=attitude,
+                               body_rate=body_rate)
+
+    def update(self, t: float, state: SystemState, reference: ReferenceSample,
+               feedforward: LinkFeedforward | None) -> Commands:
+        c = np.ascontiguousarray
+        if self._mode == control_kernel.ZERO:
+            ff = (self._zeros, self._zeros, self._zeros_attitude, self._zeros)
+        else:
+            if feedforward is None:
+                feedforward = self.link_feedforward(reference)
+            ff = (c(feedforward.omega_d, dtype=float), c(feedforward.omega_d_dot, dtype=float),
+                  c(feedforward.attitude, dtype=float), c(feedforward.body_rate, dtype=float))
+        m0, g, J0 = self._payload
+        out = control_kernel.update(
+            self._mode, c(state.x0, dtype=float), c(state.v0, dtype=float), c(state.R0, dtype=float),
+            c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
+            c(state.R, dtype=float), *self._reference(reference), *ff,
+            m0, g, J0, self._inertia_inv, self._pinv, self._attach, *self._vehicles, self._max_thrust, *self._gains)
+        self._check(out[0], t)
+        return Commands(*out[1:14], payload_jets=out[14:18], link_accel=out[18])
 
 
 def _attitude_from_thrust(u: np.ndarray, b1: np.ndarray) -> np.ndarray:

@@ -34,14 +34,14 @@ def predict(controller: Controller, state: SystemState, reference: ReferenceSamp
     if horizon_s <= 0:
         return state
     h = horizon_s
-    controller.update(reference.t, state, reference)  # fills the jets and link accelerations of this state
-    x, v, R, W = controller.last_payload_jets
-    powers = np.array([1.0, h, h * h])
-    x0 = powers @ x[:3]
-    v0 = powers @ v[:3]
-    R0 = orthonormalize(np.einsum("k,kab->ab", powers, R[:3]))
-    Omega0 = powers @ W[:3]
-    link_accel = controller.last_link_accel
+    commands = controller.update(reference.t, state, reference)
+    x, v, R, W = commands.payload_jets
+    powers = h ** np.arange(x.shape[0])
+    x0 = powers @ x
+    v0 = powers @ v
+    R0 = orthonormalize(np.einsum("k,kab->ab", powers, R))
+    Omega0 = powers @ W
+    link_accel = commands.link_accel
     omega = state.omega + h * link_accel
     mid = state.omega + 0.5 * h * link_accel
     q = np.einsum("nab,nb->na", so3_exp(h * mid), state.q)

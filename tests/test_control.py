@@ -192,3 +192,48 @@ def test_point_to_point_is_smooth_and_arrives():
     mid = move.at(3.0)
     h = 1e-5
     np.testing.assert_allclose(mid.velocity, (move.at(3 + h).position - move.at(3 - h).position) / (2 * h), atol=1e-8)
+
+
+def _assert_same_commands(a, b):
+    for field in dataclasses.fields(a):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        for xx, yy in zip(x, y) if isinstance(x, tuple) else [(x, y)]:
+            np.testing.assert_allclose(xx, yy, rtol=0, atol=1e-11, err_msg=field.name)
+
+
+@pytest.mark.parametrize("n", [3, 7])
+@pytest.mark.parametrize("feedforward", ["closed_loop", "reference", "zero"])
+def test_compiled_law_matches_the_numpy_reference(n, feedforward):
+    """gcs.control_kernel is the same law as Controller's numpy methods, to rounding, on random states."""
+    from bench.systems import ring_system
+
+    system = load_system("lee2014") if n == 3 else ring_system(n)
+    compiled = Controller(system, feedforward=feedforward)
+    reference = Controller(system, feedforward=feedforward, backend="numpy")
+    rng = np.random.default_rng(400 + n)
+    trajectory = figure_eight()
+    for _ in range(5):
+        state = random_state(system, rng, speed=0.5)
+        ref = trajectory.at(rng.uniform(0, 20))
+        _assert_same_commands(compiled.update(1.0, state, ref), reference.update(1.0, state, ref))
+        ff_c, ff_n = compiled.link_feedforward(ref), reference.link_feedforward(ref)
+        _assert_same_commands(ff_c, ff_n)
+        # A feed-forward computed ahead of time gives the same commands.
+        _assert_same_commands(compiled.update(1.0, state, ref, ff_n), reference.update(1.0, state, ref, ff_n))
+
+
+def test_compiled_law_reports_bad_input_like_the_numpy_reference(system):
+    from protocol.state import resting_state
+
+    state = random_state(system, np.random.default_rng(5))
+    nan_state = SystemState.unchecked(np.array([np.nan, 0.0, 0.0]), state.v0, state.R0, state.Omega0,
+                                      state.q, state.omega, state.R, state.Omega)
+    bad_b1 = dataclasses.replace(system, yaw_reference=np.tile(E3, (3, 1)))
+    hover = Hover(position=(0, 0, -1)).at(0.0)
+    for backend in ("compiled", "numpy"):
+        with pytest.raises(ControlError, match="non-finite"):
+            Controller(system, backend=backend).update(0.0, nan_state, Hover().at(0.0))
+        with pytest.raises(ControlError, match="yaw reference"):
+            Controller(bad_b1, backend=backend).update(0.0, resting_state(3, x0=(0, 0, -1)), hover)
+    with pytest.raises(ValueError, match="backend"):
+        Controller(system, backend="fortran")
