@@ -18,8 +18,7 @@ from protocol.geometry import cross, project_tangent, so3_exp
 from protocol.state import SystemState
 from protocol.system import System, normalized_from_thrust
 from sitl_plant.autopilot import AttitudeSetpoint, applied_thrust, attitude_moment
-from sitl_plant.dynamics import accelerations
-from sitl_plant.integrator import step
+from sitl_plant.integrator import CompiledPlant
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,6 +91,7 @@ def simulate(
         raise ValueError("control_period must be a whole multiple of plant_dt")
     steps_per_cycle = int(round(ratio))
     ctrl = controller or Controller(system, feedforward=feedforward)
+    plant = CompiledPlant(system)
     state = initial_state
     rows = []
     saturated = slack = 0
@@ -108,11 +108,11 @@ def simulate(
         rows.append(dict(
             t=t, x0=state.x0, x0_des=reference.position, R0=state.R0, R0_des=reference.attitude,
             q=state.q, q_des=cmd.q_d, R=state.R, R_des=cmd.attitude, thrust=thrust, moment=moment,
-            tension=accelerations(system, state, thrust, moment).tension,
+            tension=plant.accelerations(state, thrust, moment).tension,
         ))
         if k == cycles:
             break
         for _ in range(steps_per_cycle):
             moment = attitude_moment(system, state, setpoint)
-            state = step(system, state, thrust, moment, plant_dt)
+            state = plant.step(state, thrust, moment, plant_dt)
     return ClosedLoopResult(FlightLog.from_rows(rows), state, saturated, slack)

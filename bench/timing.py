@@ -20,7 +20,7 @@ from bench.systems import ring_system
 from gcs.control import Controller
 from gcs.trajectory import figure_eight
 from sitl_plant.autopilot import AttitudeSetpoint, attitude_moment
-from sitl_plant.integrator import step
+from sitl_plant.integrator import CompiledPlant, step
 
 SIZES = (3, 6, 12, 24, 48)
 
@@ -44,6 +44,7 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
         ctrl = Controller(system)
         ctrl_numpy = Controller(system, backend="numpy")
         naive = PerVehicleController(system)
+        plant = CompiledPlant(system)
         ref = trajectory.at(3.0)
         state = ctrl.reference_state(ref)
         cmd = ctrl.update(3.0, state, ref)
@@ -56,7 +57,8 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
             per_vehicle_loop_us=_median_us(lambda: naive.update(3.0, state, ref), repeats, calls),
             reference_sample_us=_median_us(lambda: trajectory.at(3.0), repeats, calls),
             autopilot_us=_median_us(lambda: attitude_moment(system, state, setpoint), repeats, calls),
-            plant_step_us=_median_us(lambda: step(system, state, cmd.thrust, moment, 1e-3), repeats, calls),
+            plant_step_us=_median_us(lambda: plant.step(state, cmd.thrust, moment, 1e-3), repeats, calls),
+            plant_step_numpy_us=_median_us(lambda: step(system, state, cmd.thrust, moment, 1e-3), repeats, calls),
         ))
     return rows
 
@@ -64,14 +66,14 @@ def measure(sizes=SIZES, repeats: int = 7, calls: int = 100) -> list[dict]:
 def format_table(rows: list[dict]) -> str:
     lines = [
         "| n | control law, compiled (us) | same, numpy (us) | per-vehicle loop (us) | numpy / compiled "
-        "| loop / compiled | plant step (us) | autopilot (us) | reference sample (us) |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| loop / compiled | plant step, compiled (us) | same, numpy (us) | autopilot (us) | reference sample (us) |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         lines.append(
             f"| {r['n']} | {r['control_us']:.0f} | {r['numpy_us']:.0f} | {r['per_vehicle_loop_us']:.0f} | "
             f"{r['numpy_us'] / r['control_us']:.1f} | {r['per_vehicle_loop_us'] / r['control_us']:.1f} | "
-            f"{r['plant_step_us']:.0f} | "
+            f"{r['plant_step_us']:.0f} | {r['plant_step_numpy_us']:.0f} | "
             f"{r['autopilot_us']:.0f} | {r['reference_sample_us']:.0f} |"
         )
     return "\n".join(lines)

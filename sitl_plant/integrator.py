@@ -22,10 +22,11 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.geometry import so3_dexp_inv, so3_exp
-from protocol.state import SystemState
+from protocol.state import SystemState, resting_state
 from protocol.system import System
 
-from .dynamics import accelerations
+from . import plant_kernel
+from .dynamics import Accelerations, accelerations
 
 
 def step(system: System, state: SystemState, thrust: np.ndarray, moment: np.ndarray, dt: float) -> SystemState:
@@ -83,3 +84,42 @@ def _advance(state: SystemState, slope: np.ndarray, h: float) -> SystemState:
         R=state.R @ rot[n + 1:],
         Omega=state.Omega + v[3],
     )
+
+
+class CompiledPlant:
+    """:func:`step` and :func:`sitl_plant.dynamics.accelerations` for one system, compiled
+    (:mod:`sitl_plant.plant_kernel`): the same results to rounding, ~20x faster at n = 3.
+
+    Inputs are made C-contiguous float64, so that one compiled signature serves every
+    call; the kernels are compiled (or loaded from numba's cache) at construction.
+    """
+
+    def __init__(self, system: System):
+        c = np.ascontiguousarray
+        self.system = system
+        self._constants = (float(system.payload_mass), float(system.gravity), c(system.payload_inertia, dtype=float),
+                           c(system.attach, dtype=float), c(system.vehicle_mass, dtype=float),
+                           c(system.link_length, dtype=float), c(system.vehicle_inertia, dtype=float),
+                           c(system.vehicle_inertia_inv, dtype=float))
+        rest = resting_state(system.n, x0=(0.0, 0.0, -1.0))
+        self.step(rest, np.zeros(system.n), np.zeros((system.n, 3)), 1e-3)
+
+    @staticmethod
+    def _arrays(state: SystemState, thrust, moment):
+        c = np.ascontiguousarray
+        return (c(state.x0, dtype=float), c(state.v0, dtype=float), c(state.R0, dtype=float),
+                c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
+                c(state.R, dtype=float), c(state.Omega, dtype=float), c(thrust, dtype=float), c(moment, dtype=float))
+
+    def accelerations(self, state: SystemState, thrust, moment) -> Accelerations:
+        out = plant_kernel.accelerations(*self._arrays(state, thrust, moment), *self._constants)
+        return Accelerations(*out)
+
+    def step(self, state: SystemState, thrust, moment, dt: float) -> SystemState:
+        """As :func:`step`: ``state`` advanced by ``dt`` s under constant thrust (n,) N and moment (n, 3) N·m."""
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        end, finite = plant_kernel.step(*self._arrays(state, thrust, moment), float(dt), *self._constants)
+        if not finite:
+            return SystemState(*end)  # validation names the non-finite field
+        return SystemState.unchecked(*end)

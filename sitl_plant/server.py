@@ -40,8 +40,7 @@ from protocol.system import System, normalized_from_thrust, thrust_from_normaliz
 from protocol import impairment, zenoh_link
 
 from .autopilot import AttitudeSetpoint, attitude_moment
-from .dynamics import accelerations
-from .integrator import step
+from .integrator import CompiledPlant
 from .vehicle import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
     VehicleAutopilot, default_intervals_us,
@@ -95,6 +94,7 @@ class PlantServer:
     def __init__(self, config: PlantConfig):
         self.config = config
         self.system = s = config.system
+        self.plant = CompiledPlant(s)  # the model, compiled; sitl_plant.integrator.step is its reference
         n = s.n
         self.dt = 1.0 / config.physics_rate_hz
         self.steps_per_tick = int(round(config.physics_rate_hz / config.telemetry_rate_hz))
@@ -385,7 +385,7 @@ class PlantServer:
         armed = np.array([v.armed for v in vehicles])
         thrust = np.where(armed, thrust_from_normalized(s, setpoint.throttle), 0.0)
         moment = np.where(armed[:, None], attitude_moment(s, state, setpoint), 0.0)
-        self.state = step(s, state, thrust, moment, self.dt)
+        self.state = self.plant.step(state, thrust, moment, self.dt)
         self._applied = (thrust, moment)
         self._check_end(armed)
 
@@ -394,7 +394,7 @@ class PlantServer:
         if self.phase != zenoh_link.PHASE_FLYING:
             return
         thrust, moment = self._applied
-        self.tension = accelerations(self.system, self.state, thrust, moment).tension
+        self.tension = self.plant.accelerations(self.state, thrust, moment).tension
         slack = self.tension <= 0.0
         self.slack_events += (slack & ~self._slack).astype(np.uint32)
         self.stats.slack_ticks += int(slack.any())
