@@ -143,8 +143,11 @@ class Controller:
         self.feedforward = feedforward
         self.backend = backend
         p = system.allocation
-        # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant).
+        # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant). The allocation is
+        # mu_body = pinv [F; M] + bias; the bias is zero unless vehicles are lost (degraded()).
         self._allocation_pinv = p.T @ np.linalg.inv(p @ p.T)
+        self._allocation_bias = np.zeros(3 * system.n)
+        self.lost: tuple = ()
         self._inertia_inv = np.linalg.inv(system.payload_inertia)
         self._ml = system.vehicle_mass * system.link_length
         if backend == "compiled":
@@ -155,6 +158,59 @@ class Controller:
                 self.update(0.0, self.reference_state(hover), hover)
             except ControlError:
                 pass  # compiled all the same; a degenerate system is reported where it is flown
+
+    def degraded(self, lost: list[int]) -> "Controller":
+        """This controller for the vehicles left when those at indices ``lost`` no longer obey.
+
+        A lost vehicle's link still hangs on the payload (its autopilot's failsafe flies
+        it), so its force on the payload is taken as given: by default its share of a
+        hover, ``pinv [-m0 g e3; 0]`` in the payload frame, or what
+        :meth:`assume_lost_link_forces` sets (a measured tension, say). ``F_d, M_d``
+        less that are allocated over the others by the minimum-norm least-squares
+        pseudo-inverse of their columns of P. With rank < 6 (three vehicles less one)
+        the wrench component they cannot produce, the payload's rotation about the
+        line through their attachment points, is left out instead of being asked of
+        them. Commands computed for a lost vehicle are meaningless and must not be sent.
+        """
+        s = self.system
+        lost = sorted(set(int(i) for i in lost) | set(self.lost))
+        if not lost or any(not 0 <= i < s.n for i in lost):
+            raise ValueError(f"lost must name vehicles among 0..{s.n - 1}, got {lost}")
+        p = s.allocation
+        full_pinv = p.T @ np.linalg.inv(p @ p.T)
+        keep = np.ones(3 * s.n, dtype=bool)
+        for i in lost:
+            keep[3 * i:3 * i + 3] = False
+        other = Controller.__new__(Controller)
+        other.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_kernel"})
+        other.lost = tuple(lost)
+        other._keep = keep
+        other._allocation_pinv = np.zeros_like(full_pinv)
+        other._allocation_pinv[keep] = np.linalg.pinv(p[:, keep], rcond=1e-9)
+        other._allocation_bias = np.zeros(3 * s.n)
+        if self.backend == "compiled":
+            other._kernel = _CompiledLaw(other)
+        hover_share = (full_pinv @ np.concatenate([-s.payload_mass * s.gravity * E3, np.zeros(3)])).reshape(s.n, 3)
+        other.assume_lost_link_forces(hover_share[lost])
+        return other
+
+    def lost_link_forces(self) -> np.ndarray:
+        """The forces (len(lost), 3) N, payload frame, assumed for the lost vehicles' links."""
+        return self._lost_forces.copy()
+
+    def assume_lost_link_forces(self, forces_body: np.ndarray) -> None:
+        """Set the forces (len(lost), 3) N, payload frame, that the lost vehicles' links exert (see degraded)."""
+        forces_body = np.asarray(forces_body, dtype=float).reshape(len(self.lost), 3)
+        if not np.all(np.isfinite(forces_body)):
+            raise ControlError("assumed force of a lost link is not finite")
+        given = np.zeros((self.system.n, 3))
+        given[list(self.lost)] = forces_body
+        self._lost_forces = forces_body.copy()
+        given = given.ravel()
+        # mu_body = pinv_rest ([F; M] - P given) + given
+        self._allocation_bias[:] = given - self._allocation_pinv @ (self.system.allocation @ given)
+        if self.backend == "compiled":
+            self._kernel._bias[:] = self._allocation_bias
 
     # -- feed-forward along the reference -------------------------------------------
 
@@ -176,7 +232,9 @@ class Controller:
         j_omega = np.einsum("ab,kb->ka", J0, omega)
         moment = taylor.cross(omega, j_omega)[:L] + np.einsum("ab,kb->ka", J0, taylor.derivative(omega))[:L]
         wrench = np.concatenate([taylor.contract("ba,b->a", att, force), moment], axis=1)
-        mu_body = np.einsum("ij,kj->ki", self._allocation_pinv, wrench).reshape(L, n, 3)
+        mu_body = np.einsum("ij,kj->ki", self._allocation_pinv, wrench)
+        mu_body[0] += self._allocation_bias
+        mu_body = mu_body.reshape(L, n, 3)
         mu = taylor.contract("ab,nb->na", att, mu_body)
         q = -taylor.normalize(mu)
         q_dot = taylor.derivative(q)
@@ -233,7 +291,9 @@ class Controller:
             + W_d_dot @ J0.T
         )
         wrench = np.concatenate([taylor.contract("ba,b->a", R0, F_d), M_d], axis=-1)
-        mu_body = (wrench @ self._allocation_pinv.T).reshape(L, s.n, 3)
+        mu_body = wrench @ self._allocation_pinv.T
+        mu_body[0] += self._allocation_bias
+        mu_body = mu_body.reshape(L, s.n, 3)
         mu_d = taylor.contract("ab,nb->na", R0, mu_body)
         return F_d, M_d, mu_d
 
@@ -400,6 +460,7 @@ class _CompiledLaw:
         self._payload = (float(s.payload_mass), float(s.gravity), c(s.payload_inertia, dtype=float))
         self._inertia_inv = c(controller._inertia_inv, dtype=float)
         self._pinv = c(controller._allocation_pinv, dtype=float)
+        self._bias = c(controller._allocation_bias, dtype=float)
         self._attach = c(s.attach, dtype=float)
         self._vehicles = (c(s.vehicle_mass, dtype=float), c(s.link_length, dtype=float),
                           c(s.yaw_reference, dtype=float))
@@ -423,7 +484,7 @@ class _CompiledLaw:
     def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
         m0, g, J0 = self._payload
         status, q_d, omega_d, omega_d_dot, attitude, body_rate = control_kernel.link_feedforward(
-            *self._reference(reference), m0, g, J0, self._pinv, self._attach, *self._vehicles)
+            *self._reference(reference), m0, g, J0, self._pinv, self._bias, self._attach, *self._vehicles)
         self._check(status, reference.t)
         return LinkFeedforward(q_d=q_d, omega_d=omega_d, omega_d_dot=omega_d_dot, attitude=attitude,
                                body_rate=body_rate)
@@ -443,7 +504,8 @@ class _CompiledLaw:
             self._mode, c(state.x0, dtype=float), c(state.v0, dtype=float), c(state.R0, dtype=float),
             c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
             c(state.R, dtype=float), *self._reference(reference), *ff,
-            m0, g, J0, self._inertia_inv, self._pinv, self._attach, *self._vehicles, self._max_thrust, *self._gains)
+            m0, g, J0, self._inertia_inv, self._pinv, self._bias, self._attach, *self._vehicles, self._max_thrust,
+            *self._gains)
         self._check(out[0], t)
         return Commands(*out[1:14], payload_jets=out[14:18], link_accel=out[18])
 

@@ -89,7 +89,7 @@ def _normalize_jet(v):
 # -- the payload level -------------------------------------------------------------------
 
 @njit(cache=True)
-def _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, kx, kv, kR, kW, n):
+def _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, bias, kx, kv, kR, kW, n):
     """Jets (length L) of ``F_d`` (Fd), ``M_d`` (Md) and ``mu_id`` (muid) from jets of the payload state."""
     F = np.zeros((L, 3))
     for k in range(L):
@@ -138,6 +138,8 @@ def _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, kx, kv, 
             _matvec_into(R[i], F[k - i], wrench[:3], True)
         wrench[3:] = M[k]
         mu_body = pinv @ wrench
+        if k == 0:
+            mu_body += bias  # the allocation's constant part (Controller.degraded)
         for j in range(n):
             for i in range(L - k):  # mu[k + i] += R[i] mu_body[k]
                 _matvec_into(R[i], mu_body[3 * j:3 * j + 3], mu[k + i, j], False)
@@ -168,7 +170,7 @@ def _payload_response(L, mu, R, W, attach, J0, J0_inv, m0, n):
 
 
 @njit(cache=True)
-def desired_link_jets(length, x0, v0, R0, W0, q, omega, pos, att, w_d, m0, g, J0, J0_inv, pinv, attach,
+def desired_link_jets(length, x0, v0, R0, W0, q, omega, pos, att, w_d, m0, g, J0, J0_inv, pinv, bias, attach,
                       kx, kv, kR, kW):
     """``F_d, M_d, mu_id`` jets of ``length`` along the closed loop, and the payload-state Taylor coefficients.
 
@@ -187,7 +189,7 @@ def desired_link_jets(length, x0, v0, R0, W0, q, omega, pos, att, w_d, m0, g, J0
         _cross_into(omega[j], q[j], q_jet[1, j], 1.0)
     L = 1
     while True:
-        F, M, mu_d = _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, kx, kv, kR, kW, n)
+        F, M, mu_d = _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, bias, kx, kv, kR, kW, n)
         if L == length:
             return F, M, mu_d, x, v, R, W
         # (mui) as jets: mu_i = (q_i . mu_id) q_i, Cauchy products with the two-term jet of q_i.
@@ -241,7 +243,7 @@ def _attitude_from_thrust(u, b1, attitude):
 
 
 @njit(cache=True)
-def link_feedforward(pos, att, w_d, m0, g, J0, pinv, attach, vehicle_mass, link_length, b1):
+def link_feedforward(pos, att, w_d, m0, g, J0, pinv, bias, attach, vehicle_mass, link_length, b1):
     """Feed-forward along the reference (:meth:`gcs.control.Controller.link_feedforward`).
 
     Returns ``status, q_d, omega_d, omega_d_dot, attitude, body_rate`` (the fields of LinkFeedforward).
@@ -268,6 +270,8 @@ def link_feedforward(pos, att, w_d, m0, g, J0, pinv, attach, vehicle_mass, link_
             _matvec_into(att[i], force[k - i], wrench[:3], True)
         wrench[3:] = moment[k]
         mu_body = pinv @ wrench
+        if k == 0:
+            mu_body += bias  # the allocation's constant part (Controller.degraded)
         for j in range(n):
             for i in range(L - k):
                 _matvec_into(att[i], mu_body[3 * j:3 * j + 3], mu[k + i, j], False)
@@ -318,7 +322,7 @@ def link_feedforward(pos, att, w_d, m0, g, J0, pinv, attach, vehicle_mass, link_
 @njit(cache=True)
 def update(mode, x0, v0, R0, W0, q, omega_measured, R_vehicle, pos, att, w_d,
            ff_omega_d, ff_omega_d_dot, ff_attitude, ff_body_rate,
-           m0, g, J0, J0_inv, pinv, attach, vehicle_mass, link_length, b1, max_thrust,
+           m0, g, J0, J0_inv, pinv, bias, attach, vehicle_mass, link_length, b1, max_thrust,
            kx, kv, kR, kW, kq, kw):
     """One cycle of the control law (:meth:`gcs.control.Controller.update`).
 
@@ -330,7 +334,8 @@ def update(mode, x0, v0, R0, W0, q, omega_measured, R_vehicle, pos, att, w_d,
     n = q.shape[0]
     length = _CLOSED_LOOP_JET if mode == CLOSED_LOOP else 1
     F_jet, M_jet, mu_d_jet, xj, vj, Rj, Wj = desired_link_jets(
-        length, x0, v0, R0, W0, q, omega_measured, pos, att, w_d, m0, g, J0, J0_inv, pinv, attach, kx, kv, kR, kW)
+        length, x0, v0, R0, W0, q, omega_measured, pos, att, w_d, m0, g, J0, J0_inv, pinv, bias, attach,
+        kx, kv, kR, kW)
 
     # Only the part of a measured link rate normal to the link moves it (the plant does the same).
     omega = np.empty((n, 3))

@@ -149,6 +149,7 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "plant_outcome": plant_stats.get("outcome"),
         "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),
         "input_events": result.events,
+        "lost_vehicles": result.lost_vehicles,
         "input_counters": result.counters,
         "vehicle_setpoint_timeouts": [v["setpoint_timeouts"] for v in vehicles],
     })

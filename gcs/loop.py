@@ -10,6 +10,11 @@ trajectory's start.
 At the end of the trajectory (or on Ctrl-C) the payload is flown back to where it
 started with a smooth point-to-point move, held there, and the vehicles are
 disarmed over the stand.
+
+A vehicle whose telemetry stays away longer than ``lost_after_s`` is lost for good:
+it gets no more setpoints (its own failsafe flies it), the rank of P over the
+vehicles left is checked and reported, and the payload is brought smoothly to a
+stop and held where it is (see :meth:`FlightLoop._check_lost`).
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from protocol import zenoh_link
 from protocol.errors import StateError
 from protocol.mavlink_link import TlogWriter, mavlink
 from protocol.state import SystemState
-from protocol.system import System, normalized_from_thrust
+from protocol.system import System, allocation_rank, normalized_from_thrust
 
 from .control import ControlError, Controller
 from .metrics import FlightLog
@@ -45,6 +50,16 @@ GAP_INPUT_WAIT_S = 0.002
 
 class ConnectionTimeout(RuntimeError):
     """Something the ground controller needs did not show up in time; the message says what."""
+
+
+# Disarm only with the payload this close to the stand and this slow (the plant's stand takes 0.1 m).
+LANDING_TOLERANCE_M = 0.05
+LANDING_SPEED_M_S = 0.2
+
+# Integral gain (1/s², per unit payload mass) that corrects the assumed force of a lost vehicle's
+# link from the payload's position error: the closed loop s³ + k_v s² + k_x s + k_i (k_x = k_v = 4)
+# is stable below k_i = 16; 1 corrects in a few seconds without exciting the lost link's swing.
+LOST_LINK_INTEGRAL_GAIN = 1.0
 
 
 @dataclass
@@ -69,6 +84,9 @@ class FlyConfig:
     max_input_age_s: float = 1.5   # no setpoint is computed from payload data older than this (dead reckoning
                                    # spans shorter gaps; the vehicles' own 1 s failsafe takes over after)
     input_wait_s: float = 0.004    # how long a cycle waits for the rest of a tick's inputs (under a 5 ms period)
+    lost_after_s: float = 3.0      # a vehicle silent this long is lost for good: hold (see FlightLoop._check_lost)
+    hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
+    land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
 
 
 @dataclass
@@ -88,6 +106,7 @@ class FlightResult:
     timeline: list = field(default_factory=list)
     events: list = field(default_factory=list)      # (flight time, text): inputs going stale and fresh
     counters: dict = field(default_factory=dict)
+    lost_vehicles: list = field(default_factory=list)  # what was lost, when, rank(P) of the rest, what was done
 
 
 def fly(config: FlyConfig) -> FlightResult:
@@ -180,6 +199,10 @@ class FlightLoop:
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
         self.in_gap = False  # the last cycle had no payload sample
         self.next_progress = 0.0
+        self.lost: set[int] = set()  # vehicle ids lost for good this flight
+        self.lost_events: list[dict] = []
+        self.back_reported: set[int] = set()
+        self.waiting_over_stand = False
 
     # -- inputs ----------------------------------------------------------------------
 
@@ -280,6 +303,7 @@ class FlightLoop:
                 if not new_payload:
                     t += state_ms / 1000.0 - payload.header.sim_time
                 ages = self.health.update(self._times(payload, link_sample), t)
+                self._check_lost(t, ages)
                 if self._end_sequence(t):
                     continue
                 self._cycle(t, state_ms, payload, link_sample, ages, phase)
@@ -300,10 +324,85 @@ class FlightLoop:
             self.ending = True
             self.disarm_at = at + self.config.return_s + self.config.hold_s
         if self.disarm_at is not None and t >= self.disarm_at:
+            if not self._over_stand() and t < self.disarm_at + self.config.land_wait_s:
+                if not self.waiting_over_stand:
+                    self.waiting_over_stand = True
+                    self._say(t, f"payload not settled on the stand yet; holding over it up to "
+                                 f"{self.config.land_wait_s:g} s before disarming")
+                return False
+            if not self._over_stand():
+                self._say(t, f"disarming with the payload {self._stand_offset():.2f} m from the stand: it will drop",
+                          error=True)
             self._disarm_all()
             self.disarm_at = None
             return True
         return self.ending and self.disarm_at is None  # disarmed: waiting for the plant to report the landing
+
+    def _check_lost(self, t: float, ages: dict) -> None:
+        """Declare vehicles silent for ``lost_after_s`` lost for good, and hold what is left.
+
+        The lost vehicle's link still hangs on the payload and its autopilot's failsafe
+        (level, hover thrust) flies it: near a hover that is close to what the controller
+        would command it, so the law keeps its full model and the payload is brought to a
+        smooth stop where it is and held there; the trajectory is abandoned. rank(P) over
+        the vehicles left says whether they could still control the payload on their own
+        (the paper's (A1)); below 6 they cannot, and this hold is the safest thing left.
+        """
+        cfg = self.config
+        for vid in sorted(self.lost - self.back_reported):
+            if ages[f"vehicle {vid}"] <= cfg.stale_after_s:
+                self.back_reported.add(vid)
+                self._say(t, f"vehicle {vid} telemetry back; not rejoined (lost for good this flight)")
+        newly = [vid for vid in self.ids if vid not in self.lost and ages[f"vehicle {vid}"] > cfg.lost_after_s]
+        if not newly:
+            return
+        self.lost.update(newly)
+        remaining = [vid for vid in self.ids if vid not in self.lost]
+        rank = allocation_rank(self.system.attach[[self.ids.index(v) for v in remaining]])
+        verdict = (f"rank(P) = {rank} < 6: they cannot control the payload's attitude on their own"
+                   if rank < 6 else "rank(P) = 6: they could still control the payload")
+        self.ctrl = self.ctrl.degraded([self.ids.index(v) for v in newly])
+        # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
+        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
+        self.ahead = None  # prepared with the old allocation
+        action = "none (already returning to the stand)" if self.ending else self._hold(t)
+        self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
+                     f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
+        self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))
+
+    def _estimate_lost_link_forces(self, state: SystemState, reference) -> None:
+        """Integral action on the payload position, spent on the lost links' assumed forces.
+
+        Their real force is unknown (their failsafe, not the controller, flies them); a constant
+        error in it shows as a steady payload position error, which this removes. (Feeding back
+        a measured link tension instead made the hold chatter: a rigid link's tension answers
+        the other vehicles' commands at once.)
+        """
+        error = state.x0 - reference.position
+        k = LOST_LINK_INTEGRAL_GAIN * self.system.payload_mass * self.period / len(self.ctrl.lost)
+        self.lost_force += k * error
+        self.ctrl.assume_lost_link_forces(self.lost_force @ state.R0)
+
+    def _hold(self, t: float) -> str:
+        """Bring the reference smoothly to rest near where it is and hold there; says what it did."""
+        now = self.trajectory.at(t)
+        # Stop where a constant deceleration from the present velocity would: about v T / 2 ahead.
+        stop = now.position + 0.5 * self.config.hold_stop_s * now.velocity
+        self.trajectory = Then(self.trajectory, ReturnToRest(now, tuple(stop), self.config.hold_stop_s), t)
+        return (f"hold: payload brought to rest in {self.config.hold_stop_s:g} s at "
+                f"({stop[0]:.2f}, {stop[1]:.2f}, {stop[2]:.2f}) m NED and held there")
+
+    def _say(self, t: float, text: str, error: bool = False) -> None:
+        (log.error if error else log.warning)("t=%.3f s: %s", t, text)
+        self.health.events.append((round(t, 3), text))
+
+    def _stand_offset(self) -> float:
+        return float(np.linalg.norm(self.estimate[1].x0 - self.stand)) if self.estimate else float("inf")
+
+    def _over_stand(self) -> bool:
+        """The payload rests close enough above the stand to disarm (it would drop otherwise)."""
+        return (self._stand_offset() < LANDING_TOLERANCE_M
+                and float(np.linalg.norm(self.estimate[1].v0)) < LANDING_SPEED_M_S)
 
     def _disarm_all(self):
         try:
@@ -329,7 +428,8 @@ class FlightLoop:
         cfg = self.config
         started = time.perf_counter_ns()
         self.input_wait.append((time.monotonic_ns() - max(self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns)) / 1e6)
-        fresh = [i for i, vid in enumerate(self.ids) if ages[f"vehicle {vid}"] <= cfg.max_input_age_s]
+        fresh = [i for i, vid in enumerate(self.ids)
+                 if vid not in self.lost and ages[f"vehicle {vid}"] <= cfg.max_input_age_s]
         gap = ages["payload"] > 0.5 * self.period  # this tick's payload sample is missing
         dead_reckoning = gap and self.estimate is not None
         if ages["payload"] > cfg.max_input_age_s or not fresh:
@@ -362,6 +462,8 @@ class FlightLoop:
                 reference, feedforward = ahead[1], ahead[2]
             else:
                 reference, feedforward = self.trajectory.at(t_ref), None
+            if self.ctrl.lost:
+                self._estimate_lost_link_forces(now, reference)
             cmd = self.ctrl.update(t_ref, state, reference, feedforward)
         except (StateError, ControlError) as exc:
             self.counts["control_errors"] += 1
@@ -415,6 +517,7 @@ class FlightLoop:
             input_wait_ms=pct(self.input_wait),
             timeline=self.timeline,
             events=self.health.events,
+            lost_vehicles=self.lost_events,
             counters={**{k: v for k, v in c.items() if k not in ("missed", "saturated", "slack", "control_errors", "cycles")},
                       "stale_zenoh_samples": self.inputs.stale_samples,
                       "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles)},

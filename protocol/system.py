@@ -195,6 +195,12 @@ _VEHICLE_FIELDS = (
 )
 
 
+def allocation_rank(attach: np.ndarray) -> int:
+    """rank(P) of the vehicles attached at ``attach`` (k, 3); the paper's (A1) needs 6."""
+    attach = np.asarray(attach, dtype=float).reshape(-1, 3)
+    return int(np.linalg.matrix_rank(allocation_matrix(attach))) if attach.shape[0] else 0
+
+
 def allocation_matrix(attach: np.ndarray) -> np.ndarray:
     """The paper's ``P = [I ... I; hat(rho_1) ... hat(rho_n)]``, shape (6, 3n)."""
     n = attach.shape[0]

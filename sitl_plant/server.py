@@ -340,18 +340,22 @@ class PlantServer:
         """Lockstep: hold simulated time until the ground controller has answered the state of ``tick``.
 
         Waits up to the lockstep timeout for the first setpoint computed from that
-        state, then at most ``LOCKSTEP_STRAGGLER_S`` for the other armed vehicles (the
-        ground controller sends a cycle's setpoints back to back, and sends none to a
-        vehicle whose data it holds too old). Counted on arrival at the sockets, before
+        state, then at most ``LOCKSTEP_STRAGGLER_S`` for the other armed vehicles that it
+        answered last tick (the ground controller sends a cycle's setpoints back to back,
+        and sends none to a vehicle whose data it holds too old). Counted on arrival at the sockets, before
         any uplink impairment, so lost setpoints do not stall the simulation.
         """
         deadline = time.monotonic() + self.config.lockstep_timeout_s
         first_seen = None
+        previous_tick = tick - int(round(self.steps_per_tick * self.dt * 1000))
         while not self._stop.is_set():
             self._process_inbox()
             armed = [i for i, v in enumerate(self.vehicles) if v.armed]
             answered = [i for i in armed if self._raw_setpoint_tick[i] >= tick]
-            if len(answered) == len(armed):
+            # Vehicles the ground controller answered last tick are expected now; one it has stopped
+            # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
+            expected = [i for i in armed if self._raw_setpoint_tick[i] >= previous_tick] or armed
+            if all(i in answered for i in expected):
                 return
             now = time.monotonic()
             if answered and first_seen is None:

@@ -220,6 +220,9 @@ def test_compiled_law_matches_the_numpy_reference(n, feedforward):
         _assert_same_commands(ff_c, ff_n)
         # A feed-forward computed ahead of time gives the same commands.
         _assert_same_commands(compiled.update(1.0, state, ref, ff_n), reference.update(1.0, state, ref, ff_n))
+        # and so does the allocation without a lost vehicle
+        lost_c, lost_n = compiled.degraded([1]), reference.degraded([1])
+        _assert_same_commands(lost_c.update(1.0, state, ref), lost_n.update(1.0, state, ref))
 
 
 def test_compiled_law_reports_bad_input_like_the_numpy_reference(system):
@@ -237,3 +240,34 @@ def test_compiled_law_reports_bad_input_like_the_numpy_reference(system):
             Controller(bad_b1, backend=backend).update(0.0, resting_state(3, x0=(0, 0, -1)), hover)
     with pytest.raises(ValueError, match="backend"):
         Controller(system, backend="fortran")
+
+
+@pytest.mark.parametrize("n, lost, full_rank", [(6, [2], True), (3, [1], False)])
+def test_degraded_allocation_spends_the_wrench_on_the_vehicles_left(n, lost, full_rank):
+    """Lost links carry their assumed force; the rest make up F_d, M_d, exactly when rank(P) of
+    the rest is 6, in the least-squares sense when it is not (the residual is what they cannot make)."""
+    from bench.systems import ring_system
+    from protocol.system import allocation_rank
+
+    system = load_system("lee2014") if n == 3 else ring_system(n)
+    keep = [i for i in range(n) if i not in lost]
+    assert (allocation_rank(system.attach[keep]) == 6) == full_rank
+    rng = np.random.default_rng(90 + n)
+    for backend in ("compiled", "numpy"):
+        ctrl = Controller(system, backend=backend).degraded(lost)
+        assert ctrl.lost == tuple(lost)
+        ctrl.assume_lost_link_forces(rng.normal(size=(len(lost), 3)))
+        state = random_state(system, rng, speed=0.3)
+        cmd = ctrl.update(0.0, state, figure_eight().at(2.0))
+        mu_body = cmd.mu_d @ state.R0  # R0^T mu_d, per link
+        np.testing.assert_allclose(mu_body[lost], ctrl.lost_link_forces(), atol=1e-12)
+        wanted = np.concatenate([state.R0.T @ cmd.F_d, cmd.M_d])
+        residual = wanted - system.allocation @ mu_body.ravel()
+        columns = np.concatenate([np.arange(3 * i, 3 * i + 3) for i in keep])
+        np.testing.assert_allclose(system.allocation[:, columns].T @ residual, 0.0, atol=1e-10)
+        if full_rank:
+            np.testing.assert_allclose(residual, 0.0, atol=1e-10)
+        else:
+            assert np.linalg.norm(residual) > 1e-3  # a random state asks for what two vehicles cannot give
+    with pytest.raises(ValueError, match="lost"):
+        Controller(system).degraded([n])

@@ -135,3 +135,23 @@ def test_zenoh_payload_loss_for_one_second_is_flagged_and_recovered(tmp_path):
     assert summary["vehicle_setpoint_timeouts"] == [0, 0, 0]  # the vehicles never lost their setpoints
     after = tracking_errors(log, 8.0, 10.0)
     assert after.payload_position_max_m < 0.05, after
+
+
+def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
+    """Vehicle 2 silent from 4 s to 11 s: declared lost at 3 s, rank(P) of vehicles 1 and 3 is 5,
+    the payload is brought to a stop and held by the two left, vehicle 2 gets no setpoint again
+    (not even when its telemetry returns), and the flight still ends on the stand."""
+    summary, log = _fly(tmp_path, "lost", 14.0, "v2.blackout=4+7")
+    [lost] = summary["lost_vehicles"]
+    assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
+    assert 7.0 <= lost["at_s"] <= 7.5 and lost["action"].startswith("hold"), lost
+    events = [text for _, text in summary["input_events"]]
+    assert any("LOST" in text and "rank(P) = 5 < 6" in text for text in events), events
+    assert any("not rejoined" in text for text in events), events
+    plant = json.loads((tmp_path / "lost" / "plant_stats.json").read_text())
+    assert plant["vehicles"][1]["setpoints_accepted"] <= 4.0 * 200 + 5  # none after the blackout began
+    assert summary["outcome"] == "landed"
+    hold = log.t >= 13.0
+    hold &= log.t < 14.0
+    error = np.linalg.norm(log.x0[hold] - log.x0_des[hold], axis=1)
+    assert error.max() < 0.45, error.max()  # held near the stop point (no integral on the unknown link before)
