@@ -146,8 +146,9 @@ class Controller:
         # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant). The allocation is
         # mu_body = pinv [F; M] + bias; the bias is zero unless vehicles are lost (degraded()).
         self._allocation_pinv = p.T @ np.linalg.inv(p @ p.T)
-        self._allocation_bias = np.zeros(3 * system.n)
         self.lost: tuple = ()
+        self._hover_share = np.zeros((0, 3))  # lost links' default force (degraded())
+        self._hover_bias = np.zeros(3 * system.n)
         self._inertia_inv = np.linalg.inv(system.payload_inertia)
         self._ml = system.vehicle_mass * system.link_length
         if backend == "compiled":
@@ -165,7 +166,7 @@ class Controller:
         A lost vehicle's link still hangs on the payload (its autopilot's failsafe flies
         it), so its force on the payload is taken as given: by default its share of a
         hover, ``pinv [-m0 g e3; 0]`` in the payload frame, or what
-        :meth:`assume_lost_link_forces` sets (a measured tension, say). ``F_d, M_d``
+        ``update(..., lost_link_forces=...)`` is given (an estimate, say). ``F_d, M_d``
         less that are allocated over the others by the minimum-norm least-squares
         pseudo-inverse of their columns of P. With rank < 6 (three vehicles less one)
         the wrench component they cannot produce, the payload's rotation about the
@@ -184,33 +185,33 @@ class Controller:
         other = Controller.__new__(Controller)
         other.__dict__.update({k: v for k, v in self.__dict__.items() if k != "_kernel"})
         other.lost = tuple(lost)
-        other._keep = keep
         other._allocation_pinv = np.zeros_like(full_pinv)
         other._allocation_pinv[keep] = np.linalg.pinv(p[:, keep], rcond=1e-9)
-        other._allocation_bias = np.zeros(3 * s.n)
+        hover_share = (full_pinv @ np.concatenate([-s.payload_mass * s.gravity * E3, np.zeros(3)])).reshape(s.n, 3)
+        other._hover_share = hover_share[lost]
+        other._hover_bias = other.allocation_bias(other._hover_share)
         if self.backend == "compiled":
             other._kernel = _CompiledLaw(other)
-        hover_share = (full_pinv @ np.concatenate([-s.payload_mass * s.gravity * E3, np.zeros(3)])).reshape(s.n, 3)
-        other.assume_lost_link_forces(hover_share[lost])
         return other
 
     def lost_link_forces(self) -> np.ndarray:
-        """The forces (len(lost), 3) N, payload frame, assumed for the lost vehicles' links."""
-        return self._lost_forces.copy()
+        """Default forces (len(lost), 3) N, payload frame, of the lost vehicles' links: their hover share."""
+        return self._hover_share.copy()
 
-    def assume_lost_link_forces(self, forces_body: np.ndarray) -> None:
-        """Set the forces (len(lost), 3) N, payload frame, that the lost vehicles' links exert (see degraded)."""
-        forces_body = np.asarray(forces_body, dtype=float).reshape(len(self.lost), 3)
-        if not np.all(np.isfinite(forces_body)):
-            raise ControlError("assumed force of a lost link is not finite")
+    def allocation_bias(self, lost_link_forces: np.ndarray | None) -> np.ndarray:
+        """The allocation's constant part (3n,) when the lost links exert ``lost_link_forces``
+        (len(lost), 3) N in the payload frame: ``mu_body = pinv_rest ([F; M] - P given) + given``."""
+        if not self.lost:
+            return self._hover_bias
+        if lost_link_forces is None:
+            return self._hover_bias
+        forces = np.asarray(lost_link_forces, dtype=float)
+        if forces.shape != (len(self.lost), 3) or not np.all(np.isfinite(forces)):
+            raise ControlError(f"lost_link_forces must be finite, shape {(len(self.lost), 3)}; got {forces.shape}")
         given = np.zeros((self.system.n, 3))
-        given[list(self.lost)] = forces_body
-        self._lost_forces = forces_body.copy()
+        given[list(self.lost)] = forces
         given = given.ravel()
-        # mu_body = pinv_rest ([F; M] - P given) + given
-        self._allocation_bias[:] = given - self._allocation_pinv @ (self.system.allocation @ given)
-        if self.backend == "compiled":
-            self._kernel._bias[:] = self._allocation_bias
+        return given - self._allocation_pinv @ (self.system.allocation @ given)
 
     # -- feed-forward along the reference -------------------------------------------
 
@@ -233,7 +234,7 @@ class Controller:
         moment = taylor.cross(omega, j_omega)[:L] + np.einsum("ab,kb->ka", J0, taylor.derivative(omega))[:L]
         wrench = np.concatenate([taylor.contract("ba,b->a", att, force), moment], axis=1)
         mu_body = np.einsum("ij,kj->ki", self._allocation_pinv, wrench)
-        mu_body[0] += self._allocation_bias
+        mu_body[0] += self._hover_bias
         mu_body = mu_body.reshape(L, n, 3)
         mu = taylor.contract("ab,nb->na", att, mu_body)
         q = -taylor.normalize(mu)
@@ -263,7 +264,7 @@ class Controller:
 
     # -- desired link forces along the closed-loop flow ----------------------------
 
-    def _desired_link_forces(self, x0, v0, R0, W0, reference: ReferenceSample):
+    def _desired_link_forces(self, x0, v0, R0, W0, reference: ReferenceSample, bias: np.ndarray):
         """Jets of ``F_d`` (Fd), ``M_d`` (Md) and ``mu_id`` (muid) from jets of the payload state.
 
         All state jets have the same length L (1 = plain values); shapes (L, 3),
@@ -292,7 +293,7 @@ class Controller:
         )
         wrench = np.concatenate([taylor.contract("ba,b->a", R0, F_d), M_d], axis=-1)
         mu_body = wrench @ self._allocation_pinv.T
-        mu_body[0] += self._allocation_bias
+        mu_body[0] += bias
         mu_body = mu_body.reshape(L, s.n, 3)
         mu_d = taylor.contract("ab,nb->na", R0, mu_body)
         return F_d, M_d, mu_d
@@ -309,7 +310,8 @@ class Controller:
         W0_dot = (moment - taylor.cross(W0, W0 @ J0.T)) @ self._inertia_inv.T
         return mu.sum(axis=1) / s.payload_mass, W0_dot
 
-    def desired_link_jets(self, state: SystemState, reference: ReferenceSample, length: int = 3):
+    def desired_link_jets(self, state: SystemState, reference: ReferenceSample, length: int = 3,
+                          bias: np.ndarray | None = None):
         """``F_d, M_d, mu_id`` and their time derivatives along the closed loop, as jets.
 
         The payload's own accelerations follow from the link forces in closed form
@@ -326,7 +328,8 @@ class Controller:
         x[0], v[0], R[0], W[0] = state.x0, state.v0, state.R0, state.Omega0
         q_jet = np.stack([state.q, cross(state.omega, state.q)])  # q, dq/dt (parallel part of omega drops out)
         for L in range(1, length + 1):
-            F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference)
+            F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference,
+                                                       self._hover_bias if bias is None else bias)
             if L == length:
                 self._payload_jets = (x, v, R, W)  # read by update(), which returns them
                 return F_d, M_d, mu_d
@@ -343,11 +346,13 @@ class Controller:
     # -- the control law -----------------------------------------------------------
 
     def update(self, t: float, state: SystemState, reference: ReferenceSample,
-               feedforward: LinkFeedforward | None = None) -> Commands:
+               feedforward: LinkFeedforward | None = None, lost_link_forces: np.ndarray | None = None) -> Commands:
         """Commands for ``state`` at time ``t`` (s) tracking ``reference`` (sampled at t).
 
         ``feedforward`` may be ``self.link_feedforward(reference)`` computed ahead
         of time (it depends on the reference only); it is computed here otherwise.
+        ``lost_link_forces`` (len(lost), 3) N, payload frame: what the links of lost
+        vehicles exert, for a :meth:`degraded` controller (default: their hover share).
 
         Raises
         ------
@@ -356,7 +361,7 @@ class Controller:
             or a command is not finite.
         """
         if self.backend == "compiled":
-            return self._kernel.update(t, state, reference, feedforward)
+            return self._kernel.update(t, state, reference, feedforward, self.allocation_bias(lost_link_forces))
         s, k = self.system, self.gains
         m, ml = s.vehicle_mass, self._ml
         R0, W0 = state.R0, state.Omega0
@@ -365,7 +370,8 @@ class Controller:
         omega = project_tangent(q, state.omega)
 
         length = 3 if self.feedforward == "closed_loop" else 1
-        F_d_jet, M_d_jet, mu_d_jet = self.desired_link_jets(state, reference, length)
+        F_d_jet, M_d_jet, mu_d_jet = self.desired_link_jets(state, reference, length,
+                                                             self.allocation_bias(lost_link_forces))
         F_d, M_d, mu_d = F_d_jet[0], M_d_jet[0], mu_d_jet[0]
         q_d_jet = -taylor.normalize(mu_d_jet)
         q_d = q_d_jet[0]
@@ -460,7 +466,7 @@ class _CompiledLaw:
         self._payload = (float(s.payload_mass), float(s.gravity), c(s.payload_inertia, dtype=float))
         self._inertia_inv = c(controller._inertia_inv, dtype=float)
         self._pinv = c(controller._allocation_pinv, dtype=float)
-        self._bias = c(controller._allocation_bias, dtype=float)
+        self._hover_bias = c(controller._hover_bias, dtype=float)
         self._attach = c(s.attach, dtype=float)
         self._vehicles = (c(s.vehicle_mass, dtype=float), c(s.link_length, dtype=float),
                           c(s.yaw_reference, dtype=float))
@@ -484,13 +490,13 @@ class _CompiledLaw:
     def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
         m0, g, J0 = self._payload
         status, q_d, omega_d, omega_d_dot, attitude, body_rate = control_kernel.link_feedforward(
-            *self._reference(reference), m0, g, J0, self._pinv, self._bias, self._attach, *self._vehicles)
+            *self._reference(reference), m0, g, J0, self._pinv, self._hover_bias, self._attach, *self._vehicles)
         self._check(status, reference.t)
         return LinkFeedforward(q_d=q_d, omega_d=omega_d, omega_d_dot=omega_d_dot, attitude=attitude,
                                body_rate=body_rate)
 
     def update(self, t: float, state: SystemState, reference: ReferenceSample,
-               feedforward: LinkFeedforward | None) -> Commands:
+               feedforward: LinkFeedforward | None, bias: np.ndarray) -> Commands:
         c = np.ascontiguousarray
         if self._mode == control_kernel.ZERO:
             ff = (self._zeros, self._zeros, self._zeros_attitude, self._zeros)
@@ -504,7 +510,8 @@ class _CompiledLaw:
             self._mode, c(state.x0, dtype=float), c(state.v0, dtype=float), c(state.R0, dtype=float),
             c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
             c(state.R, dtype=float), *self._reference(reference), *ff,
-            m0, g, J0, self._inertia_inv, self._pinv, self._bias, self._attach, *self._vehicles, self._max_thrust,
+            m0, g, J0, self._inertia_inv, self._pinv, c(bias, dtype=float), self._attach, *self._vehicles,
+            self._max_thrust,
             *self._gains)
         self._check(out[0], t)
         return Commands(*out[1:14], payload_jets=out[14:18], link_accel=out[18])

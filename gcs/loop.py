@@ -370,8 +370,8 @@ class FlightLoop:
                      f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
         self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))
 
-    def _estimate_lost_link_forces(self, state: SystemState, reference) -> None:
-        """Integral action on the payload position, spent on the lost links' assumed forces.
+    def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:
+        """Integral action on the payload position, spent on the lost links' assumed forces (payload frame).
 
         Their real force is unknown (their failsafe, not the controller, flies them); a constant
         error in it shows as a steady payload position error, which this removes. (Feeding back
@@ -381,7 +381,7 @@ class FlightLoop:
         error = state.x0 - reference.position
         k = LOST_LINK_INTEGRAL_GAIN * self.system.payload_mass * self.period / len(self.ctrl.lost)
         self.lost_force += k * error
-        self.ctrl.assume_lost_link_forces(self.lost_force @ state.R0)
+        return self.lost_force @ state.R0  # payload frame, as Controller.update takes them
 
     def _hold(self, t: float) -> str:
         """Bring the reference smoothly to rest near where it is and hold there; says what it did."""
@@ -462,9 +462,8 @@ class FlightLoop:
                 reference, feedforward = ahead[1], ahead[2]
             else:
                 reference, feedforward = self.trajectory.at(t_ref), None
-            if self.ctrl.lost:
-                self._estimate_lost_link_forces(now, reference)
-            cmd = self.ctrl.update(t_ref, state, reference, feedforward)
+            lost_forces = self._estimate_lost_link_forces(now, reference) if self.ctrl.lost else None
+            cmd = self.ctrl.update(t_ref, state, reference, feedforward, lost_forces)
         except (StateError, ControlError) as exc:
             self.counts["control_errors"] += 1
             log.error("no setpoint this cycle: %s", exc)

@@ -256,11 +256,13 @@ def test_degraded_allocation_spends_the_wrench_on_the_vehicles_left(n, lost, ful
     for backend in ("compiled", "numpy"):
         ctrl = Controller(system, backend=backend).degraded(lost)
         assert ctrl.lost == tuple(lost)
-        ctrl.assume_lost_link_forces(rng.normal(size=(len(lost), 3)))
+        given = rng.normal(size=(len(lost), 3))
         state = random_state(system, rng, speed=0.3)
-        cmd = ctrl.update(0.0, state, figure_eight().at(2.0))
+        cmd = ctrl.update(0.0, state, figure_eight().at(2.0), lost_link_forces=given)
         mu_body = cmd.mu_d @ state.R0  # R0^T mu_d, per link
-        np.testing.assert_allclose(mu_body[lost], ctrl.lost_link_forces(), atol=1e-12)
+        np.testing.assert_allclose(mu_body[lost], given, atol=1e-12)
+        default = ctrl.update(0.0, state, figure_eight().at(2.0)).mu_d @ state.R0
+        np.testing.assert_allclose(default[lost], ctrl.lost_link_forces(), atol=1e-12)
         wanted = np.concatenate([state.R0.T @ cmd.F_d, cmd.M_d])
         residual = wanted - system.allocation @ mu_body.ravel()
         columns = np.concatenate([np.arange(3 * i, 3 * i + 3) for i in keep])
@@ -271,3 +273,5 @@ def test_degraded_allocation_spends_the_wrench_on_the_vehicles_left(n, lost, ful
             assert np.linalg.norm(residual) > 1e-3  # a random state asks for what two vehicles cannot give
     with pytest.raises(ValueError, match="lost"):
         Controller(system).degraded([n])
+    with pytest.raises(ControlError, match="lost_link_forces"):
+        Controller(system).degraded(lost).update(0.0, state, Hover().at(0.0), lost_link_forces=np.full((1, 3), np.nan))
