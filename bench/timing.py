@@ -92,6 +92,13 @@ def main(argv=None) -> int:
     for r in rows[1:]:
         print(f"n={r['n']:>2}: control x{r['control_us'] / base['control_us']:.2f}, "
               f"plant x{r['plant_step_us'] / base['plant_step_us']:.2f} for x{r['n'] / base['n']:.0f} vehicles")
+    ns = np.array([r["n"] for r in rows], dtype=float)
+    for key, label in (("control_us", "control law, compiled"), ("plant_step_us", "plant step, compiled")):
+        cost = np.array([r[key] for r in rows])
+        slope, intercept = np.polyfit(ns, cost, 1)
+        worst = np.max(np.abs(intercept + slope * ns - cost) / cost)
+        print(f"{label}: {intercept:.1f} us + {slope:.2f} us per vehicle (linear fit, worst residual "
+              f"{100 * worst:.0f} %)")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "timing.json").write_text(json.dumps(rows, indent=2))
     (args.out / "timing.md").write_text(table + "\n")
