@@ -89,6 +89,26 @@ def _normalize_jet(v):
 # -- the payload level -------------------------------------------------------------------
 
 @njit(cache=True)
+def _allocate(L, R, F, M, pinv, bias, n):
+    """Jets of the link forces ``mu_i = R [pinv [R^T F; M] + bias]_i`` (muid): the wrench in the
+    payload frame, allocated, back to NED; Cauchy products with the jet of the rotation ``R``."""
+    mu = np.zeros((L, n, 3))
+    wrench = np.zeros(6)
+    for k in range(L):
+        wrench[:] = 0.0
+        for i in range(k + 1):
+            _matvec_into(R[i], F[k - i], wrench[:3], True)
+        wrench[3:] = M[k]
+        mu_body = pinv @ wrench
+        if k == 0:
+            mu_body += bias  # the allocation's constant part (Controller.degraded)
+        for j in range(n):
+            for i in range(L - k):  # mu[k + i] += R[i] mu_body[k]
+                _matvec_into(R[i], mu_body[3 * j:3 * j + 3], mu[k + i, j], False)
+    return mu
+
+
+@njit(cache=True)
 def _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, bias, kx, kv, kR, kW, n):
     """Jets (length L) of ``F_d`` (Fd), ``M_d`` (Md) and ``mu_id`` (muid) from jets of the payload state."""
     F = np.zeros((L, 3))
@@ -130,20 +150,7 @@ def _desired_link_forces(L, x, v, R, W, pos, att, w_d, m0, g, J0, pinv, bias, kx
         for i in range(k + 1):
             _cross_into(W_d[i], JW_d[k - i], M[k], 1.0)
         _matvec_into(J0, W_d_dot[k], M[k], False)
-    mu = np.zeros((L, n, 3))
-    wrench = np.zeros(6)
-    for k in range(L):
-        wrench[:] = 0.0
-        for i in range(k + 1):
-            _matvec_into(R[i], F[k - i], wrench[:3], True)
-        wrench[3:] = M[k]
-        mu_body = pinv @ wrench
-        if k == 0:
-            mu_body += bias  # the allocation's constant part (Controller.degraded)
-        for j in range(n):
-            for i in range(L - k):  # mu[k + i] += R[i] mu_body[k]
-                _matvec_into(R[i], mu_body[3 * j:3 * j + 3], mu[k + i, j], False)
-    return F, M, mu
+    return F, M, _allocate(L, R, F, M, pinv, bias, n)
 
 
 @njit(cache=True)
@@ -262,19 +269,7 @@ def link_feedforward(pos, att, w_d, m0, g, J0, pinv, bias, attach, vehicle_mass,
         for i in range(k + 1):
             _cross_into(w_d[i], J_w[k - i], moment[k], 1.0)  # W x J0 W
     force[0, 2] -= m0 * g
-    mu = np.zeros((L, n, 3))
-    wrench = np.zeros(6)
-    for k in range(L):
-        wrench[:] = 0.0
-        for i in range(k + 1):
-            _matvec_into(att[i], force[k - i], wrench[:3], True)
-        wrench[3:] = moment[k]
-        mu_body = pinv @ wrench
-        if k == 0:
-            mu_body += bias  # the allocation's constant part (Controller.degraded)
-        for j in range(n):
-            for i in range(L - k):
-                _matvec_into(att[i], mu_body[3 * j:3 * j + 3], mu[k + i, j], False)
+    mu = _allocate(L, att, force, moment, pinv, bias, n)
     q_d = np.empty((n, 3))
     omega_d = np.zeros((n, 3))
     omega_d_dot = np.zeros((n, 3))
