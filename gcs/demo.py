@@ -25,6 +25,9 @@ from .metrics import tracking_errors
 
 
 LOCKSTEP_INPUT_WAIT_S = 0.5  # the plant's own lockstep timeout; this machine stalls for up to ~0.25 s
+# In lockstep, how long a cycle waits for a vehicle's attitude once the tick's Zenoh samples are in:
+# the plant sent it before them, so it is in the socket already unless its link dropped or delayed it.
+LOCKSTEP_ATTITUDE_WAIT_S = 0.005
 
 
 @dataclass
@@ -82,6 +85,7 @@ def run_demo(config: DemoConfig) -> dict:
             # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
             # keeps the run exact and deterministic; in real time a control period is all there is.
             input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
+            attitude_wait_s=LOCKSTEP_ATTITUDE_WAIT_S if config.lockstep else None,
         )
         result = fly(fly_config)
     finally:

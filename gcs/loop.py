@@ -84,6 +84,8 @@ class FlyConfig:
     max_input_age_s: float = 1.5   # no setpoint is computed from payload data older than this (dead reckoning
                                    # spans shorter gaps; the vehicles' own 1 s failsafe takes over after)
     input_wait_s: float = 0.004    # how long a cycle waits for the rest of a tick's inputs (under a 5 ms period)
+    attitude_wait_s: float | None = None  # the same for the vehicles' attitudes once links and payload are in
+                                          # (None: input_wait_s); see _complete_tick
     lost_after_s: float = 3.0      # a vehicle silent this long is lost for good: hold (see FlightLoop._check_lost)
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
@@ -228,18 +230,29 @@ class FlightLoop:
         Only vehicles whose telemetry kept up with the payload samples last cycle are waited for:
         one that lags (a delayed link) will not catch up within the wait.
         """
+        cfg = self.config
         tick_ms = int(round(payload.header.sim_time * 1000))
-        deadline = time.monotonic_ns() + self.config.input_wait_s * 1e9
+        start = time.monotonic_ns()
+        deadline = start + cfg.input_wait_s * 1e9
         lag_limit_ms = 1000.0 * self.period
         keeping_up = [v for v in self.vehicles if self.last_cycle_ms - v.attitude_time_ms < lag_limit_ms]
+        links_in_ns = None
         while True:
             # Read what is already here before looking at the clock: a stall of this process must not
             # make it miss packets that arrived in time (it would make lockstep runs irreproducible).
             self.links.service()
             link_sample = self.inputs.latest()[1]
-            if link_sample.header.seq >= payload.header.seq and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
+            links_in = link_sample.header.seq >= payload.header.seq
+            if links_in and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
                 return
-            if time.monotonic_ns() >= deadline:
+            now = time.monotonic_ns()
+            if links_in and cfg.attitude_wait_s is not None:
+                # The plant sends a tick's attitudes before its Zenoh samples, so once those are in, an
+                # attitude still missing was lost or delayed on its link: a long wait only slows lockstep.
+                links_in_ns = links_in_ns or now
+                if now >= links_in_ns + cfg.attitude_wait_s * 1e9:
+                    return
+            if now >= deadline:
                 return
             select.select([self.links, self.wake], [], [], 0.0005)
 

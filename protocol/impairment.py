@@ -201,6 +201,15 @@ class ImpairmentCounters:
         return dict(self.__dict__)
 
 
+def merged_counters(counters: list[ImpairmentCounters]) -> dict:
+    """The sum of several links' counters (one direction carried on several random streams)."""
+    total = ImpairmentCounters()
+    for c in counters:
+        for key, value in c.as_dict().items():
+            setattr(total, key, getattr(total, key) + value)
+    return total.as_dict()
+
+
 class ImpairedLink:
     """Applies one :class:`Impairment` to a stream of packets on the caller's clock.
 
@@ -210,9 +219,16 @@ class ImpairedLink:
 
     def __init__(self, impairment: Impairment, seed: int, stream: int):
         self.impairment = impairment
+        self._seed = (seed, stream)
         self.rng = np.random.default_rng([seed, stream])
         self.counters = ImpairmentCounters()
         self._bad = False  # Gilbert-Elliott state
+
+    def restart_random_stream(self) -> None:
+        """Start the random draws over (counters are kept): the plant does so when the flight
+        starts, so that how much traffic the set-up took on the wall clock does not shift them."""
+        self.rng = np.random.default_rng([*self._seed, 1])
+        self._bad = False
 
     def _lost(self) -> bool:
         imp = self.impairment

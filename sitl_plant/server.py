@@ -134,7 +134,13 @@ class PlantServer:
         self.impairment_plan = plan
         active = not plan.is_null
         ids = [int(v) for v in s.vehicle_ids]
-        self._uplinks = [impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 2 * i) for i, v in enumerate(ids)] if active else None
+        # Two random streams per uplink: setpoints, which come once per tick, and the rest (heartbeats,
+        # commands and their retries), which the ground station times by its wall clock. One stream
+        # would let wall-clock traffic shift the setpoints' loss pattern, and lockstep runs with loss
+        # would not repeat.
+        self._uplinks = [(impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 2 * i),
+                          impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 20_000 + i))
+                         for i, v in enumerate(ids)] if active else None
         self._downlinks = [impairment.ImpairedLink(plan.link(v, "down"), plan.seed, 2 * i + 1) for i, v in enumerate(ids)] if active else None
         self._zenoh_impaired = impairment.ImpairedLink(plan.zenoh, plan.seed, 10_000) if active else None
         self._outgoing: list = []  # heap: (release sim time, order, kind, vehicle, data, address)
@@ -214,7 +220,8 @@ class PlantServer:
                 if self._uplinks is None:
                     self._handle(i, rx)
                     continue
-                for release, item in self._uplinks[i].offer(rx, self.sim_time, self._flight_time()):
+                link = self._uplinks[i][0 if rx.message.get_type() == "SET_ATTITUDE_TARGET" else 1]
+                for release, item in link.offer(rx, self.sim_time, self._flight_time()):
                     if release <= self.sim_time + 1e-12:
                         self._handle(i, item)
                     else:
@@ -367,6 +374,14 @@ class PlantServer:
                 return
             time.sleep(0.0001)
 
+    def _restart_impairment(self):
+        """The links' random draws start at the flight's start: the set-up before it runs on the wall
+        clock (commands, retries, held telemetry), and its traffic must not shift them."""
+        if self._uplinks is None:
+            return
+        for link in [*itertools.chain.from_iterable(self._uplinks), *self._downlinks, self._zenoh_impaired]:
+            link.restart_random_stream()
+
     def _physics_step(self):
         s = self.system
         vehicles = self.vehicles
@@ -432,6 +447,8 @@ class PlantServer:
         self.stats.ticks += 1
         tick_ms = int(round(self.sim_time * 1000))
         flying = self.phase == zenoh_link.PHASE_FLYING
+        if flying and self._step_index == self._flight_start_step + self.steps_per_tick:
+            self._restart_impairment()  # the first tick of telemetry in flight
         if flying and self._tick_sent_ns:
             prev = max(self._tick_sent_ns)
             # a control period is missed when some armed vehicle got no setpoint computed from its state
@@ -532,7 +549,8 @@ class PlantServer:
         ids = [int(v) for v in self.system.vehicle_ids]
         report = self.impairment_plan.as_dict(ids)
         report["counters"] = {
-            **{f"vehicle {v} up": self._uplinks[i].counters.as_dict() for i, v in enumerate(ids)},
+            **{f"vehicle {v} up": impairment.merged_counters([link.counters for link in self._uplinks[i]])
+               for i, v in enumerate(ids)},
             **{f"vehicle {v} down": self._downlinks[i].counters.as_dict() for i, v in enumerate(ids)},
             "zenoh": self._zenoh_impaired.counters.as_dict(),
         }
