@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--input-wait", type=float, default=4.0, metavar="MS",
                        help="how long a cycle waits for the rest of a tick's inputs, ms (default 4; "
                             "use ~50 against a plant in lockstep)")
+    fly_p.add_argument("--lost-after", type=float, default=3.0, metavar="S",
+                       help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
+    fly_p.add_argument("--land-wait", type=float, default=10.0, metavar="S",
+                       help="longest hold over the stand for the payload to settle before disarming (default 10)")
 
     demo = sub.add_parser("demo", help="start sitl-plant, fly the figure-eight, write a run folder")
     _common(demo)
@@ -126,7 +130,7 @@ def _fly(args, system) -> int:
         bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
-        input_wait_s=args.input_wait / 1e3,
+        input_wait_s=args.input_wait / 1e3, lost_after_s=args.lost_after, land_wait_s=args.land_wait,
     ))
     if args.log_npz and result.log is not None:
         result.log.save_npz(args.log_npz)
