@@ -456,7 +456,7 @@ class FlightLoop:
                 # (The vehicles' positions cannot stand in: with links near vertical they do not
                 # determine the payload's horizontal position.)
                 base_t, base = self.estimate
-                now = predict(self.ctrl, base.replace(R=measured.R, Omega=measured.Omega), self.trajectory.at(base_t),
+                now = predict(self.ctrl, base.replace(R=measured.R, Omega=measured.Omega), self.trajectory, base_t,
                               t - base_t)
                 self.counts["dead_reckoning_cycles"] += 1
             else:
@@ -465,10 +465,10 @@ class FlightLoop:
                 lag = np.array([ages[f"vehicle {vid}"] - ages["payload"] for vid in self.ids])
                 now = align_vehicles(measured, lag)
                 if ages["payload"] > 0:
-                    now = predict(self.ctrl, now, self.trajectory.at(t - ages["payload"]), ages["payload"])
+                    now = predict(self.ctrl, now, self.trajectory, t - ages["payload"], ages["payload"])
             self.estimate = (t, now)
             # The known delay still to come: the command computed now acts that much later.
-            state = predict(self.ctrl, now, self.trajectory.at(t), cfg.compensate_s) if cfg.compensate_s > 0 else now
+            state = predict(self.ctrl, now, self.trajectory, t, cfg.compensate_s) if cfg.compensate_s > 0 else now
             t_ref = t + cfg.compensate_s
             ahead = self.ahead
             if ahead is not None and abs(ahead[0] - t_ref) < 1e-9 and ahead[3] is self.trajectory:

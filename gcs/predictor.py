@@ -29,11 +29,24 @@ def align_vehicles(state: SystemState, lag_s: np.ndarray) -> SystemState:
     return state.replace(R=state.R @ so3_exp(lag[:, None] * state.Omega))
 
 
-def predict(controller: Controller, state: SystemState, reference: ReferenceSample, horizon_s: float) -> SystemState:
-    """``state`` advanced by ``horizon_s`` seconds along the controller's closed-loop model."""
+# Longest step of a prediction: the Taylor expansion below is of second order, good for a control
+# period or two; longer horizons are taken in steps, each from the state the last one reached.
+PREDICTION_STEP_S = 0.01
+
+
+def predict(controller: Controller, state: SystemState, trajectory, t: float, horizon_s: float) -> SystemState:
+    """``state`` of time ``t`` advanced by ``horizon_s`` seconds along the controller's closed-loop model,
+    in steps of at most PREDICTION_STEP_S, tracking ``trajectory`` (anything with ``.at(t)``)."""
     if horizon_s <= 0:
         return state
-    h = horizon_s
+    steps = int(np.ceil(horizon_s / PREDICTION_STEP_S - 1e-9))
+    h = horizon_s / steps
+    for k in range(steps):
+        state = _predict_step(controller, state, trajectory.at(t + k * h), h)
+    return state
+
+
+def _predict_step(controller: Controller, state: SystemState, reference: ReferenceSample, h: float) -> SystemState:
     commands = controller.update(reference.t, state, reference)
     x, v, R, W = commands.payload_jets
     powers = h ** np.arange(x.shape[0])

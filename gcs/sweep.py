@@ -88,7 +88,11 @@ def plot_map(cells: list[dict], config: SweepConfig, path: Path) -> None:
         for i, loss in enumerate(config.losses_pct):
             for j, delay in enumerate(config.delays_ms):
                 value = grid[i, j]
-                text = "crash" if np.isnan(value) else f"{value * 100:.1f}"
+                outcome = next(c["outcome"] for c in cells if c["compensated"] == compensate
+                               and c["loss_pct"] == loss and c["delay_ms"] == delay)
+                # a cell whose set-up (arming, mode, streams) never got through did not fly at all
+                text = ("no set-up" if outcome.startswith("error") else "crash") if np.isnan(value) \
+                    else f"{value * 100:.2f}"
                 ax.text(j, i, text, ha="center", va="center", fontsize=8,
                         color="red" if np.isnan(value) or value > config.threshold_m else "white")
         ax.set_xticks(range(len(config.delays_ms)), [str(d) for d in config.delays_ms])

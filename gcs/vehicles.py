@@ -25,6 +25,13 @@ log = logging.getLogger("gcs")
 RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsupported", 4: "failed", 5: "in progress"}
 
 
+# Commands and parameter sets are resent until acknowledged: every 0.5 s (well above a radio's
+# round trip), up to 20 times. Over a link that loses half the packets each way a try succeeds one
+# time in four, and 20 tries fail 0.3 % of the time where 4 failed 32 %.
+COMMAND_TIMEOUT_S = 0.5
+COMMAND_RETRIES = 19
+
+
 class VehicleError(RuntimeError):
     """A vehicle did not do what it was asked (no answer, or a refusal); says which and what."""
 
@@ -125,7 +132,8 @@ class VehicleLinks:
         now = time.monotonic_ns()
         return [vid for vid, v in self.vehicles.items() if v.address is None or now - v.last_heartbeat_ns > max_age_s * 1e9]
 
-    def command(self, system_id: int, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int:
+    def command(self, system_id: int, command: int, *params: float, timeout_s: float = COMMAND_TIMEOUT_S,
+                retries: int = COMMAND_RETRIES) -> int:
         """Send COMMAND_LONG until acknowledged; returns the MAV_RESULT. Raises VehicleError without an answer."""
         v = self.vehicles[system_id]
         if v.address is None:
@@ -142,8 +150,8 @@ class VehicleLinks:
                 time.sleep(0.002)
         raise VehicleError(f"vehicle {system_id}: no COMMAND_ACK for command {command} after {retries + 1} tries")
 
-    def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = 1.0,
-                    retries: int = 6) -> None:
+    def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = COMMAND_TIMEOUT_S,
+                    retries: int = COMMAND_RETRIES) -> None:
         """Send one COMMAND_LONG to every vehicle at once, then collect the acks, resending to the silent ones.
 
         For arming and disarming a team together: one at a time, a delayed link would leave the
@@ -185,7 +193,8 @@ class VehicleLinks:
         self.require(system_id, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
                      what="arm" if arm else "disarm")
 
-    def set_param(self, system_id: int, name: str, value: float, timeout_s: float = 0.5, retries: int = 3) -> bool:
+    def set_param(self, system_id: int, name: str, value: float, timeout_s: float = COMMAND_TIMEOUT_S,
+                  retries: int = COMMAND_RETRIES) -> bool:
         """PARAM_SET (retried) and wait for the PARAM_VALUE echo; False if the vehicle did not confirm."""
         v = self.vehicles[system_id]
         v.params.pop(name, None)

@@ -144,7 +144,7 @@ def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
     summary, log = _fly(tmp_path, "lost", 14.0, "v2.blackout=4+7")
     [lost] = summary["lost_vehicles"]
     assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
-    assert 7.0 <= lost["at_s"] <= 7.5 and lost["action"].startswith("hold"), lost
+    assert 6.99 <= lost["at_s"] <= 7.5 and lost["action"].startswith("hold"), lost  # last data from 3.995 s
     events = [text for _, text in summary["input_events"]]
     assert any("LOST" in text and "rank(P) = 5 < 6" in text for text in events), events
     assert any("not rejoined" in text for text in events), events
