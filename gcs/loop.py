@@ -450,7 +450,12 @@ class FlightLoop:
             return
         try:
             measured = self._state(payload, link_sample, ages)
-            if dead_reckoning:
+            if phase == zenoh_link.PHASE_HELD:
+                # On the stand nothing moves: the measured state is the state at any time, and a
+                # prediction (over input ages that depend on the machine's timing) would only make
+                # the commands waiting for the start differ from run to run.
+                now = state = measured
+            elif dead_reckoning:
                 # No payload sample for this tick: carry the last estimate on along the closed-loop
                 # model, one control period at a time, with the vehicles' measured attitudes.
                 # (The vehicles' positions cannot stand in: with links near vertical they do not
@@ -466,9 +471,10 @@ class FlightLoop:
                 now = align_vehicles(measured, lag)
                 if ages["payload"] > 0:
                     now = predict(self.ctrl, now, self.trajectory, t - ages["payload"], ages["payload"])
+            if phase != zenoh_link.PHASE_HELD:
+                # The known delay still to come: the command computed now acts that much later.
+                state = predict(self.ctrl, now, self.trajectory, t, cfg.compensate_s) if cfg.compensate_s > 0 else now
             self.estimate = (t, now)
-            # The known delay still to come: the command computed now acts that much later.
-            state = predict(self.ctrl, now, self.trajectory, t, cfg.compensate_s) if cfg.compensate_s > 0 else now
             t_ref = t + cfg.compensate_s
             ahead = self.ahead
             if ahead is not None and abs(ahead[0] - t_ref) < 1e-9 and ahead[3] is self.trajectory:

@@ -48,7 +48,12 @@ from .vehicle import (
 
 log = logging.getLogger("sitl_plant")
 
-LOCKSTEP_STRAGGLER_S = 0.02
+# Lockstep: how long to wait for the rest of a tick's setpoints once the first is in. The ground
+# controller sends them back to back, but a loaded machine can deschedule it in between for a
+# long while (stalls of 0.1-0.25 s are seen here); a late one would act a step later and the run
+# would not repeat. Only vehicles answered the tick before are waited for, so a vehicle the
+# ground controller stops answering costs this once, not every tick.
+LOCKSTEP_STRAGGLER_S = 0.3
 
 
 @dataclass
