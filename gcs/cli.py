@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--input-wait", type=float, default=4.0, metavar="MS",
                        help="how long a cycle waits for the rest of a tick's inputs, ms (default 4; "
                             "use ~50 against a plant in lockstep)")
+    fly_p.add_argument("--stale-after", type=float, default=0.2, metavar="S",
+                       help="an input this far behind the newest is flagged stale (default 0.2)")
+    fly_p.add_argument("--max-input-age", type=float, default=1.5, metavar="S",
+                       help="no setpoint is computed from data older than this (default 1.5)")
     fly_p.add_argument("--lost-after", type=float, default=3.0, metavar="S",
                        help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
     fly_p.add_argument("--land-wait", type=float, default=10.0, metavar="S",
@@ -131,6 +135,7 @@ def _fly(args, system) -> int:
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         input_wait_s=args.input_wait / 1e3, lost_after_s=args.lost_after, land_wait_s=args.land_wait,
+        max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
     ))
     if args.log_npz and result.log is not None:
         result.log.save_npz(args.log_npz)
