@@ -145,7 +145,7 @@ class Controller:
         p = system.allocation
         # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant). The allocation is
         # mu_body = pinv [F; M] + bias; the bias is zero unless vehicles are lost (degraded()).
-        self._allocation_pinv = p.T @ np.linalg.inv(p @ p.T)
+        self._allocation_pinv = _minimum_norm_pinv(p)
         self.lost: tuple = ()
         self._hover_share = np.zeros((0, 3))  # lost links' default force (degraded())
         self._hover_bias = np.zeros(3 * system.n)
@@ -178,7 +178,7 @@ class Controller:
         if not lost or any(not 0 <= i < s.n for i in lost):
             raise ValueError(f"lost must name vehicles among 0..{s.n - 1}, got {lost}")
         p = s.allocation
-        full_pinv = p.T @ np.linalg.inv(p @ p.T)
+        full_pinv = _minimum_norm_pinv(p)
         keep = np.ones(3 * s.n, dtype=bool)
         for i in lost:
             keep[3 * i:3 * i + 3] = False
@@ -201,9 +201,7 @@ class Controller:
     def allocation_bias(self, lost_link_forces: np.ndarray | None) -> np.ndarray:
         """The allocation's constant part (3n,) when the lost links exert ``lost_link_forces``
         (len(lost), 3) N in the payload frame: ``mu_body = pinv_rest ([F; M] - P given) + given``."""
-        if not self.lost:
-            return self._hover_bias
-        if lost_link_forces is None:
+        if not self.lost or lost_link_forces is None:
             return self._hover_bias
         forces = np.asarray(lost_link_forces, dtype=float)
         if forces.shape != (len(self.lost), 3) or not np.all(np.isfinite(forces)):
@@ -312,7 +310,12 @@ class Controller:
 
     def desired_link_jets(self, state: SystemState, reference: ReferenceSample, length: int = 3,
                           bias: np.ndarray | None = None):
-        """``F_d, M_d, mu_id`` and their time derivatives along the closed loop, as jets.
+        """``F_d, M_d, mu_id`` and their time derivatives along the closed loop, as jets."""
+        return self._closed_loop_jets(state, reference, length, bias)[:3]
+
+    def _closed_loop_jets(self, state: SystemState, reference: ReferenceSample, length: int,
+                          bias: np.ndarray | None):
+        """Jets of ``F_d, M_d, mu_id`` and the payload state's Taylor coefficients ``(x, v, R, W)``.
 
         The payload's own accelerations follow from the link forces in closed form
         (ddotx0s), (dotW0s), so the Taylor coefficients of the state are built order
@@ -331,8 +334,7 @@ class Controller:
             F_d, M_d, mu_d = self._desired_link_forces(x[:L], v[:L], R[:L], W[:L], reference,
                                                        self._hover_bias if bias is None else bias)
             if L == length:
-                self._payload_jets = (x, v, R, W)  # read by update(), which returns them
-                return F_d, M_d, mu_d
+                return F_d, M_d, mu_d, (x, v, R, W)
             qj = q_jet[:L]
             mu = taylor.multiply(taylor.dot(qj, mu_d)[..., None], qj)  # (mui)
             lin, ang = self._payload_response(mu, R[:L], W[:L])
@@ -370,8 +372,8 @@ class Controller:
         omega = project_tangent(q, state.omega)
 
         length = 3 if self.feedforward == "closed_loop" else 1
-        F_d_jet, M_d_jet, mu_d_jet = self.desired_link_jets(state, reference, length,
-                                                             self.allocation_bias(lost_link_forces))
+        F_d_jet, M_d_jet, mu_d_jet, payload_jets = self._closed_loop_jets(state, reference, length,
+                                                                          self.allocation_bias(lost_link_forces))
         F_d, M_d, mu_d = F_d_jet[0], M_d_jet[0], mu_d_jet[0]
         q_d_jet = -taylor.normalize(mu_d_jet)
         q_d = q_d_jet[0]
@@ -441,7 +443,7 @@ class Controller:
             omega_d=omega_d,
             tension_d=tension_d,
             tension_not_positive=tension_d <= 0.0,
-            payload_jets=self._payload_jets,
+            payload_jets=payload_jets,
             link_accel=link_accel,
         )
 
@@ -515,6 +517,11 @@ class _CompiledLaw:
             *self._gains)
         self._check(out[0], t)
         return Commands(*out[1:14], payload_jets=out[14:18], link_accel=out[18])
+
+
+def _minimum_norm_pinv(p: np.ndarray) -> np.ndarray:
+    """``P^T (P P^T)^-1``: the minimum-norm allocation (muid) for a full-rank P."""
+    return p.T @ np.linalg.inv(p @ p.T)
 
 
 def _attitude_from_thrust(u: np.ndarray, b1: np.ndarray) -> np.ndarray:
