@@ -113,6 +113,8 @@ def main(argv=None) -> int:
         print(describe_system(system))
         return 0
     from .loop import ConnectionTimeout
+    from protocol.mavlink_link import PortInUseError
+
     from .vehicles import VehicleError
 
     try:
@@ -121,7 +123,7 @@ def main(argv=None) -> int:
         if args.command == "sweep":
             return _sweep(args)
         return _demo(args, system)
-    except (ConnectionTimeout, VehicleError) as exc:
+    except (ConnectionTimeout, VehicleError, PortInUseError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 1
 

@@ -48,10 +48,21 @@ class DemoConfig:
     compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
 
 
+def free_udp_ports(count: int) -> list[int]:
+    """``count`` distinct free UDP ports on 127.0.0.1: all held open until all are chosen (one at a
+    time, the kernel may hand out the same port twice)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
+    try:
+        for sock in socks:
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in socks]
+    finally:
+        for sock in socks:
+            sock.close()
+
+
 def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+    return free_udp_ports(1)[0]
 
 
 def free_tcp_port() -> int:
@@ -63,10 +74,11 @@ def free_tcp_port() -> int:
 def run_demo(config: DemoConfig) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    gcs_port = config.gcs_port or free_udp_port()
+    gcs_port, *vehicle_ports = free_udp_ports(config.system.n + 1)
+    gcs_port = config.gcs_port or gcs_port
     endpoint = config.zenoh_endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
     stats_file = out / "plant_stats.json"
-    ports = ",".join(str(free_udp_port()) for _ in range(config.system.n))
+    ports = ",".join(str(p) for p in vehicle_ports)
     cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", config.system_name, "--gcs", f"127.0.0.1:{gcs_port}",
            "--vehicle-ports", ports, "--zenoh-listen", endpoint, "--stats-file", str(stats_file), *config.plant_args]
     if config.lockstep:

@@ -61,6 +61,10 @@ class EndpointCounters:
     send_errors: int = 0
 
 
+class PortInUseError(OSError):
+    """A UDP endpoint could not bind its address; the message names it."""
+
+
 class UdpEndpoint:
     """One non-blocking UDP socket speaking MAVLink 2.
 
@@ -70,8 +74,14 @@ class UdpEndpoint:
 
     def __init__(self, bind: tuple[str, int], system_id: int, component_id: int, tlog: "TlogWriter | None" = None):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(bind)
+        # No SO_REUSEADDR: on UDP it lets a second socket bind the same port and silently take its
+        # datagrams (a second ground station, or a port handed out twice); a clear EADDRINUSE is better.
+        try:
+            self.sock.bind(bind)
+        except OSError as exc:
+            self.sock.close()
+            raise PortInUseError(f"cannot bind UDP {bind[0]}:{bind[1]}: {exc.strerror} "
+                                 "(another ground station or vehicle on that port?)") from exc
         self.sock.setblocking(False)
         self.encoder = new_encoder(system_id, component_id)
         self._parser = mavlink.MAVLink(None)

@@ -7,7 +7,7 @@ import logging
 import sys
 
 
-from protocol.mavlink_link import DEFAULT_GCS_PORT
+from protocol.mavlink_link import DEFAULT_GCS_PORT, PortInUseError
 from protocol.state import resting_state
 from protocol.system import load_system
 from protocol import zenoh_link
@@ -90,7 +90,11 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"sitl-plant: --impair {exc}", file=sys.stderr)
         return 2
-    return run(config)
+    try:
+        return run(config)
+    except PortInUseError as exc:
+        print(f"sitl-plant: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

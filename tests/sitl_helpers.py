@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gcs.demo import free_udp_port
+from gcs.demo import free_udp_ports
 from gcs.vehicles import VehicleLinks
 
 
@@ -36,8 +36,7 @@ class Plant:
 
 @contextlib.contextmanager
 def running_plant(tmp_path: Path, *args: str, n: int = 3):
-    gcs_port = free_udp_port()
-    ports = [free_udp_port() for _ in range(n)]
+    gcs_port, *ports = free_udp_ports(n + 1)
     endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
     stats = tmp_path / "plant_stats.json"
     log = tmp_path / "plant.log"

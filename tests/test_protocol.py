@@ -183,3 +183,23 @@ def test_state_rejects_bad_input():
     with pytest.raises(StateError, match="rotation"):
         good.replace(R0=2 * np.eye(3)).check_manifold()
     good.check_manifold()
+
+
+def test_a_udp_port_already_bound_is_refused_by_name():
+    """No SO_REUSEADDR: a second endpoint on a port must fail, not silently take its datagrams."""
+    from protocol.mavlink_link import PortInUseError, UdpEndpoint
+
+    first = UdpEndpoint(("127.0.0.1", 0), 1, 1)
+    port = first.sock.getsockname()[1]
+    try:
+        with pytest.raises(PortInUseError, match=f"127.0.0.1:{port}"):
+            UdpEndpoint(("127.0.0.1", port), 2, 1)
+    finally:
+        first.sock.close()
+
+
+def test_free_udp_ports_are_distinct():
+    from gcs.demo import free_udp_ports
+
+    ports = free_udp_ports(50)
+    assert len(set(ports)) == 50
