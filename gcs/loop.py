@@ -20,8 +20,8 @@ stop and held where it is (see :meth:`FlightLoop._check_lost`).
 from __future__ import annotations
 
 import logging
+import os
 import select
-import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -46,6 +46,16 @@ log = logging.getLogger("gcs")
 
 POSITION_RATE_HZ = 50.0
 GAP_INPUT_WAIT_S = 0.002
+
+# Waiting for inputs. A thread woken from sleep on a 2-core virtual machine starts 0.1-0.3 ms late
+# (an idle virtual CPU halts, and waking it goes through the host), which is most of a 1 ms latency
+# budget. So around the time the next tick is due, and for the first SPIN_LIMIT_S while a tick is
+# half in, the loop polls without sleeping (yielding the CPU between polls, which lets Zenoh's own
+# threads in); the rest of the time it sleeps on the MAVLink socket in short slices, as it cannot
+# be woken by a Zenoh sample.
+SPIN_LEAD_S = 0.0005
+SPIN_LIMIT_S = 0.002
+SLEEP_SLICE_S = 0.001
 
 
 class ConnectionTimeout(RuntimeError):
@@ -118,22 +128,17 @@ def fly(config: FlyConfig) -> FlightResult:
     ids = [int(v) for v in s.vehicle_ids]
     tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
     links = VehicleLinks(ids, config.bind, tlog)
-    wake_r, wake_w = socket.socketpair()
-    wake_r.setblocking(False)
-    wake_w.setblocking(False)
     session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
                                                    config.zenoh_config_file))
-    inputs = zenoh_link.PlantStateSubscriber(session, config.zenoh_prefix, s.n, wakeup=lambda: wake_w.send(b"\0"))
+    inputs = zenoh_link.PlantStateSubscriber(session, config.zenoh_prefix, s.n)
     try:
         _wait_for_everything(config, links, inputs)
         _set_up(config, links)
-        return FlightLoop(config, links, inputs, wake_r).run()
+        return FlightLoop(config, links, inputs).run()
     finally:
         inputs.close()
         session.close()
         links.close()
-        wake_r.close()
-        wake_w.close()
         if tlog is not None:
             tlog.close()
 
@@ -143,6 +148,7 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs) -> None
     keys = zenoh_link.keys(config.zenoh_prefix)
     while True:
         links.service()
+        inputs.poll()
         payload, link_sample = inputs.latest()
         missing = []
         if no_hb := links.missing_heartbeats():
@@ -178,8 +184,8 @@ def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
 class FlightLoop:
     """One flight's control cycles; see the module docstring for the sequence."""
 
-    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, wake):
-        self.config, self.links, self.inputs, self.wake = config, links, inputs, wake
+    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs):
+        self.config, self.links, self.inputs = config, links, inputs
         s = self.system = config.system
         self.ctrl = Controller(s, feedforward=config.feedforward)
         self.stand = inputs.latest()[0].x0.copy()
@@ -188,6 +194,7 @@ class FlightLoop:
         self.ids = [int(v) for v in s.vehicle_ids]
         self.vehicles = [links.vehicles[v] for v in self.ids]
         self.period = 1.0 / config.control_rate_hz
+        self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
         self.ending = False
         self.disarm_at = None
@@ -208,15 +215,39 @@ class FlightLoop:
 
     # -- inputs ----------------------------------------------------------------------
 
-    def _wait(self):
-        ready, _, _ = select.select([self.links, self.wake], [], [], 0.05)
-        if self.wake in ready:
-            try:
-                while self.wake.recv(4096):
-                    pass
-            except BlockingIOError:
-                pass
-        self.links.service()
+    def _poll(self) -> bool:
+        """Read all MAVLink and Zenoh input waiting; True if any came."""
+        received = self.links.service() > 0
+        return self.inputs.poll() or received
+
+    def _pause(self, waiting_since_ns: int) -> None:
+        """One idle moment of a wait for inputs due now: the CPU is only yielded (to Zenoh's threads,
+        say) for the first ``SPIN_LIMIT_S``, then the wait goes on in short sleeps."""
+        if time.monotonic_ns() - waiting_since_ns < SPIN_LIMIT_S * 1e9:
+            os.sched_yield()
+        else:
+            select.select([self.links], [], [], SLEEP_SLICE_S / 2)
+
+    def _wait(self) -> None:
+        """Until some input arrives, or 50 ms.
+
+        Polls without sleeping from ``SPIN_LEAD_S`` before the next tick is due until a
+        period after; sleeps in select() on the MAVLink socket otherwise, in slices of
+        ``SLEEP_SLICE_S`` (Zenoh samples cannot wake it: see ``PlantStateSubscriber``).
+        """
+        end = time.monotonic_ns() + 50_000_000
+        period_ns = int(self.period * 1e9)
+        while not self._poll():
+            now = time.monotonic_ns()
+            if now >= end:
+                return
+            spin_from = self.next_tick_ns - int(SPIN_LEAD_S * 1e9)
+            if now < spin_from:
+                select.select([self.links], [], [], min(SLEEP_SLICE_S, (spin_from - now) / 1e9))
+            elif now > self.next_tick_ns + period_ns:  # the tick is late: stop spinning for it
+                select.select([self.links], [], [], SLEEP_SLICE_S)
+            else:
+                os.sched_yield()
 
     def _times(self, payload, link_sample) -> dict:
         times = {"payload": payload.header.sim_time, "links": link_sample.header.sim_time}
@@ -240,7 +271,7 @@ class FlightLoop:
         while True:
             # Read what is already here before looking at the clock: a stall of this process must not
             # make it miss packets that arrived in time (it would make lockstep runs irreproducible).
-            self.links.service()
+            self._poll()
             link_sample = self.inputs.latest()[1]
             links_in = link_sample.header.seq >= payload.header.seq
             if links_in and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
@@ -254,7 +285,7 @@ class FlightLoop:
                     return
             if now >= deadline:
                 return
-            select.select([self.links, self.wake], [], [], 0.0005)
+            self._pause(start)
 
     def _await_payload(self, tick_ms: int) -> bool:
         """Wait for the payload sample of ``tick_ms``; True if a new one came.
@@ -263,14 +294,16 @@ class FlightLoop:
         once a gap has begun (the last cycle went without one): nothing is coming then.
         """
         limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if self.in_gap else self.config.input_wait_s
-        deadline = time.monotonic_ns() + limit * 1e9
+        start = time.monotonic_ns()
+        deadline = start + limit * 1e9
         while True:
-            payload = self.inputs.latest()[0]  # checked before the clock, as in _complete_tick
+            self._poll()  # read before the clock, as in _complete_tick
+            payload = self.inputs.latest()[0]
             if payload.header.seq > self.last_payload_seq and int(round(payload.header.sim_time * 1000)) >= tick_ms:
                 return True
             if time.monotonic_ns() >= deadline:
                 return False
-            select.select([self.wake], [], [], 0.0005)
+            self._pause(start)
 
     # -- the loop --------------------------------------------------------------------
 
@@ -305,6 +338,7 @@ class FlightLoop:
                 else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
                     self.counts["fallback_cycles"] += 1
                     state_ms = newest_attitude_ms
+                self._expect_next_tick(state_ms, new_payload)
                 self.in_gap = not new_payload
                 phase = payload.header.phase
                 if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
@@ -327,6 +361,14 @@ class FlightLoop:
         if self.config.progress:
             print(file=sys.stderr)
         return self._result(outcome)
+
+    def _expect_next_tick(self, state_ms: int, new_payload: bool) -> None:
+        """The next tick's first input is due a period after this tick's first one arrived."""
+        arrivals = [v.attitude_arrival_ns for v in self.vehicles if v.attitude_time_ms == state_ms]
+        if new_payload:
+            arrivals += [self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns]
+        if arrivals:
+            self.next_tick_ns = min(arrivals) + int(self.period * 1e9)
 
     def _end_sequence(self, t: float) -> bool:
         """Switch to the return at the end of the trajectory; disarm over the stand. True: no command this cycle."""

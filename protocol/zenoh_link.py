@@ -162,75 +162,69 @@ def session_config(listen: list[str] | None = None, connect: list[str] | None = 
 
 
 class PlantStateSubscriber:
-    """Latest payload and link samples of one plant, decoded as they arrive.
+    """Latest payload and link samples of one plant, read by polling from the control loop.
 
-    The Zenoh callbacks only decode and store (bad samples are counted and
-    dropped), then poke ``wakeup`` so a select() loop notices without polling.
+    Samples wait in Zenoh ring channels until :meth:`poll` decodes them, so no
+    Python thread is woken per sample: on a 2-core virtual machine each such
+    wake-up (Zenoh's callback thread, then the loop's) adds 0.1-0.3 ms to the
+    loop latency. Bad samples are counted and dropped, as are duplicates and
+    samples older than the newest held. ``RING_DEPTH`` samples per key are kept;
+    a loop that polls less often than that loses the oldest (it flies on the newest).
     """
 
-    def __init__(self, session, prefix: str, n_links: int, wakeup=None):
-        import threading
+    RING_DEPTH = 32
+
+    def __init__(self, session, prefix: str, n_links: int):
+        import zenoh
 
         k = keys(prefix)
-        self._lock = threading.Lock()
         self._n = n_links
-        self._wakeup = wakeup
         self.payload: PayloadSample | None = None
         self.links: LinkSample | None = None
-        self.payload_arrival_ns = 0
+        self.payload_arrival_ns = 0  # when poll() decoded the newest payload sample (monotonic)
         self.links_arrival_ns = 0
         self.bad_samples = 0
-        self.stale_samples = 0  # duplicates and samples older than the newest held: dropped
+        self.stale_samples = 0
         self.alive: bool | None = None
-        self._subs = [
-            session.declare_subscriber(k.payload, self._on_payload),
-            session.declare_subscriber(k.links, self._on_links),
-            session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True),
-        ]
+        self._payload_sub = session.declare_subscriber(k.payload, zenoh.handlers.RingChannel(self.RING_DEPTH))
+        self._links_sub = session.declare_subscriber(k.links, zenoh.handlers.RingChannel(self.RING_DEPTH))
+        self._subs = [self._payload_sub, self._links_sub,
+                      session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)]
 
-    def _poke(self):
-        if self._wakeup is not None:
+    def poll(self) -> bool:
+        """Decode every sample waiting; True if a newer payload or link sample came."""
+        import time
+
+        links = self._newest(self._links_sub, lambda data: decode_links(data, self._n), self.links)
+        if links is not None:
+            self.links, self.links_arrival_ns = links, time.monotonic_ns()
+        payload = self._newest(self._payload_sub, decode_payload, self.payload)
+        if payload is not None:
+            self.payload, self.payload_arrival_ns = payload, time.monotonic_ns()
+        return links is not None or payload is not None
+
+    def _newest(self, subscriber, decode, held):
+        """The newest valid sample waiting on ``subscriber`` that is newer than ``held``, else None."""
+        newest = None
+        while (sample := subscriber.try_recv()) is not None:
             try:
-                self._wakeup()
-            except OSError:
-                pass
-
-    def _on_payload(self, sample):
-        import time
-
-        try:
-            decoded = decode_payload(bytes(sample.payload))
-        except CodecError:
-            self.bad_samples += 1
-            return
-        with self._lock:
-            if self.payload is not None and decoded.header.seq <= self.payload.header.seq:
+                decoded = decode(bytes(sample.payload))
+            except CodecError:
+                self.bad_samples += 1
+                continue
+            current = newest or held
+            if current is not None and decoded.header.seq <= current.header.seq:
                 self.stale_samples += 1
-                return
-            self.payload, self.payload_arrival_ns = decoded, time.monotonic_ns()
-        self._poke()
-
-    def _on_links(self, sample):
-        import time
-
-        try:
-            decoded = decode_links(bytes(sample.payload), self._n)
-        except CodecError:
-            self.bad_samples += 1
-            return
-        with self._lock:
-            if self.links is not None and decoded.header.seq <= self.links.header.seq:
-                self.stale_samples += 1
-                return
-            self.links, self.links_arrival_ns = decoded, time.monotonic_ns()
-        self._poke()
+                continue
+            newest = decoded
+        return newest
 
     def _on_alive(self, sample):
         self.alive = str(sample.kind).endswith("PUT")
 
     def latest(self) -> tuple[PayloadSample | None, LinkSample | None]:
-        with self._lock:
-            return self.payload, self.links
+        """The newest samples decoded so far (by :meth:`poll`)."""
+        return self.payload, self.links
 
     def close(self):
         for sub in self._subs:

@@ -185,12 +185,17 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
             deadline = time.monotonic() + 10
             while (sub.payload is None or sub.links is None or sub.alive is None) and time.monotonic() < deadline:
                 time.sleep(0.02)
+                sub.poll()
             first = sub.payload.header.seq
-            time.sleep(0.5)
+            for _ in range(50):  # 0.5 s, polled more often than the ring fills
+                time.sleep(0.01)
+                sub.poll()
             payload, links = sub.latest()
             # a bad sample on the same key is counted and dropped
             session.put(zenoh_link.keys().payload, b"not a sample")
-            time.sleep(0.2)
+            for _ in range(20):  # polled more often than the ring fills
+                time.sleep(0.01)
+                sub.poll()
             assert sub.bad_samples >= 1
             assert sub.alive is True
             sub.close()
