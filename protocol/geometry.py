@@ -11,6 +11,8 @@ Every function accepts a leading batch axis ("vehicles first"): ``(3,)`` or
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 E1 = np.array([1.0, 0.0, 0.0])
@@ -162,6 +164,11 @@ def _quaternion_pivot_tensor() -> np.ndarray:
 _QUAT_PIVOT = _quaternion_pivot_tensor()
 
 
+# Below this many matrices or quaternions, scalar Python arithmetic beats numpy's per-call overhead
+# (about 3 µs against 20 µs for one): these conversions sit on the telemetry-to-setpoint path.
+SMALL_BATCH = 16
+
+
 def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     """Rotation matrix (body FRD to NED) to unit quaternion ``[w, x, y, z]`` with ``w >= 0``.
 
@@ -169,6 +176,10 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     diagonal entry, divided by the square root of that entry, is ``2 p`` to full precision.
     """
     r = np.asarray(r, dtype=float)
+    if r.ndim == 2:
+        return np.array(_matrix_to_quaternion(r.tolist()))
+    if r.ndim == 3 and len(r) <= SMALL_BATCH:
+        return np.array([_matrix_to_quaternion(m) for m in r.tolist()]).reshape(len(r), 4)
     k = np.eye(4) + np.einsum("abij,...ij->...ab", _QUAT_PIVOT, r)
     diag = np.diagonal(k, axis1=-2, axis2=-1)
     pivot = np.argmax(diag, axis=-1)[..., None]
@@ -178,9 +189,27 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     return np.where(q[..., :1] < 0, -q, q)
 
 
+def _matrix_to_quaternion(m: list) -> list:
+    """:func:`rotation_to_quaternion` of one matrix given as nested lists, in scalar arithmetic."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = m
+    rows = (  # the rows of K = 4 p p^T, as in _quaternion_pivot_tensor
+        (1 + r00 + r11 + r22, r21 - r12, r02 - r20, r10 - r01),
+        (r21 - r12, 1 + r00 - r11 - r22, r01 + r10, r02 + r20),
+        (r02 - r20, r01 + r10, 1 - r00 + r11 - r22, r12 + r21),
+        (r10 - r01, r02 + r20, r12 + r21, 1 - r00 - r11 + r22),
+    )
+    pivot = max(range(4), key=lambda a: rows[a][a])
+    row = rows[pivot]
+    norm = math.sqrt(sum(v * v for v in row))
+    sign = -1.0 if row[0] < 0 else 1.0
+    return [sign * v / norm for v in row]
+
+
 def quaternion_to_rotation(quat: np.ndarray) -> np.ndarray:
     """Quaternion ``[w, x, y, z]`` (normalized here) to rotation matrix body FRD to NED."""
     quat = np.asarray(quat, dtype=float)
+    if quat.ndim == 1:
+        return np.array(_quaternion_to_matrix(*quat.tolist()))
     quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
     w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
     return np.stack(
@@ -191,3 +220,16 @@ def quaternion_to_rotation(quat: np.ndarray) -> np.ndarray:
         ],
         axis=-2,
     )
+
+
+def _quaternion_to_matrix(w: float, x: float, y: float, z: float) -> list:
+    """:func:`quaternion_to_rotation` of one quaternion, in scalar arithmetic (nested lists)."""
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if norm == 0.0:  # as numpy's 0/0: NaN, which the callers' finiteness checks then reject
+        return [[math.nan] * 3 for _ in range(3)]
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    return [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]

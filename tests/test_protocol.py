@@ -7,6 +7,7 @@ from importlib import resources
 import numpy as np
 import pytest
 
+from protocol import geometry
 from protocol.errors import StateError, SystemConfigError
 from protocol.geometry import (
     E3, attitude_error, cross, hat, orthonormalize, quaternion_to_rotation, rotation_to_quaternion,
@@ -146,6 +147,21 @@ def test_quaternion_convention_body_frd_to_ned():
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0)
     assert np.all(q[:, 0] >= 0)
     np.testing.assert_allclose(quaternion_to_rotation(q), Rs, atol=1e-12)
+
+
+def test_quaternion_conversions_scalar_and_batch_paths_agree():
+    # Small batches take scalar arithmetic (speed), large ones numpy: both must give the same answer.
+    rng = np.random.default_rng(5)
+    Rs = so3_exp(rng.normal(size=(40, 3)) * 2.0)
+    Rs[0] = np.diag([1.0, -1.0, -1.0])  # w = 0: the pivot is not w
+    batch = rotation_to_quaternion(Rs)
+    assert len(Rs) > geometry.SMALL_BATCH
+    np.testing.assert_allclose(rotation_to_quaternion(Rs[:3]), batch[:3], atol=1e-15)
+    for R, q in zip(Rs, batch):
+        np.testing.assert_allclose(rotation_to_quaternion(R), q, atol=1e-15)
+        np.testing.assert_allclose(quaternion_to_rotation(q), quaternion_to_rotation(q[None])[0], atol=1e-15)
+    assert np.isnan(quaternion_to_rotation(np.zeros(4))).all()  # a zero quaternion from a vehicle: NaN, no exception
+    assert np.isnan(quaternion_to_rotation(np.array([np.nan, 0, 0, 1.0]))).all()
 
 
 def test_orthonormalize_and_attitude_error():
