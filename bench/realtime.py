@@ -1,8 +1,10 @@
 """Real-time SITL over loopback: the demo flown several times, beside what the machine itself allows.
 
 Prints, in one run and side by side:
-- the baseline of this machine: a bare Python loop that only sleeps to a 200 Hz
-  schedule (no work at all), its lateness and the share of 5 ms periods it misses;
+- the baseline of this machine: a bare Python loop that only keeps a 200 Hz
+  schedule (no work at all), by sleeping and by busy-waiting, its lateness and the
+  share of 5 ms periods it misses (a busy-waiting loop misses one only when the
+  virtual machine takes its CPU away);
 - for each real-time demo (plant and ground controller as separate processes,
   MAVLink/UDP and Zenoh on loopback, n = 3, 200 Hz): payload RMS over the last
   10 s, loop latency (state time to setpoint arrival at the plant) p50/p99/max,
@@ -23,14 +25,20 @@ from gcs.demo import DemoConfig, run_demo
 from protocol.system import load_system
 
 
-def bare_loop_baseline(seconds: float = 10.0, period_s: float = 0.005) -> dict:
+def bare_loop_baseline(seconds: float = 10.0, period_s: float = 0.005, spin: bool = False) -> dict:
+    """Lateness of a loop that does nothing but keep a ``period_s`` schedule: by sleeping, or (``spin``)
+    by reading the clock until each period starts, which never gives up the CPU of its own accord."""
     late = []
     next_t = time.monotonic()
     for _ in range(int(seconds / period_s)):
         next_t += period_s
-        delay = next_t - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        if spin:
+            while time.monotonic() < next_t:
+                pass
+        else:
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
         late.append((time.monotonic() - next_t) * 1e3)
     a = np.array(late)
     return {"lateness_p50_ms": float(np.percentile(a, 50)), "lateness_p99_ms": float(np.percentile(a, 99)),
@@ -45,9 +53,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     system = load_system("lee2014")
     base = bare_loop_baseline()
-    print(f"machine baseline, bare 200 Hz sleep loop for 10 s: lateness p50 {base['lateness_p50_ms']:.3f} ms, "
-          f"p99 {base['lateness_p99_ms']:.2f} ms, max {base['lateness_max_ms']:.1f} ms, "
-          f"{base['missed_periods']} of {base['periods']} periods missed")
+    spin = bare_loop_baseline(spin=True)
+    for name, b in (("sleep", base), ("busy-wait", spin)):
+        print(f"machine baseline, bare 200 Hz {name} loop for 10 s: lateness p50 {b['lateness_p50_ms']:.3f} ms, "
+              f"p99 {b['lateness_p99_ms']:.2f} ms, max {b['lateness_max_ms']:.1f} ms, "
+              f"{b['missed_periods']} of {b['periods']} periods missed")
     rows = []
     for k in range(args.runs):
         s = run_demo(DemoConfig(system=system, duration_s=args.duration, out=args.out / f"run{k}", plots=False,
@@ -67,7 +77,8 @@ def main(argv=None) -> int:
           f"{med['missed']:.0f} | {med['compute_p50']:.2f} |")
     print("targets: RMS <= 5 mm, p50 <= 1 ms, p99 <= 3 ms, no missed periods")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "realtime.json").write_text(json.dumps({"baseline": base, "runs": rows, "median": med}, indent=2))
+    (args.out / "realtime.json").write_text(json.dumps({"baseline": base, "baseline_busy_wait": spin, "runs": rows,
+                                                        "median": med}, indent=2))
     return 0
 
 
