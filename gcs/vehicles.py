@@ -214,9 +214,12 @@ class VehicleLinks:
     def send_attitude_targets(self, system_ids, time_boot_ms: int, attitude, body_rate, throttle) -> None:
         """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1."""
         quaternions = rotation_to_quaternion(attitude)
-        for i, vid in enumerate(system_ids):
-            msg = attitude_target(time_boot_ms, vid, quaternions[i], body_rate[i], throttle[i])
-            self.endpoint.send(msg, self.vehicles[vid].address)
+        # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
+        # the packing of the others' (each send also wakes the receiver, which takes a while here).
+        packets = [attitude_target(time_boot_ms, vid, quaternions[i], body_rate[i], throttle[i]).pack(self.endpoint.encoder)
+                   for i, vid in enumerate(system_ids)]
+        for vid, data in zip(system_ids, packets):
+            self.endpoint.send_raw(data, self.vehicles[vid].address)
         self.setpoints_sent += len(system_ids)
 
     def close(self):
