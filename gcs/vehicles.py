@@ -105,7 +105,7 @@ class VehicleLinks:
                 v.stale_samples += 1
                 return
             attitude, rate = attitude_from_message(msg)
-            if not (np.all(np.isfinite(attitude)) and np.all(np.isfinite(rate))):
+            if not all(math.isfinite(x) for x in (*attitude.flat, *rate)):
                 v.stale_samples += 1
                 return
             v.attitude, v.body_rate = attitude, rate

@@ -143,27 +143,50 @@ class UdpEndpoint:
         self.sock.close()
 
 
+_TLOG_STAMP = struct.Struct(">Q")
+
+
 class TlogWriter:
     """A MAVLink telemetry log: each record is an 8-byte big-endian µs timestamp (since 1970) and a packet.
 
     Thread-safe; readable by ``mavutil.mavlink_connection(path)`` and ``mavlogdump.py``.
     """
 
+    # Records are kept in memory and written this many at a time: a write per packet would sit on
+    # the telemetry-to-setpoint path of the ground station (six packets a control period at n = 3).
+    BATCH = 512
+
     def __init__(self, path: str | Path):
         self._file = open(path, "wb")
         self._lock = threading.Lock()
+        self._pending: list[bytes] = []
         self.records = 0
 
     def write(self, packet: bytes, t_us: int | None = None) -> None:
-        stamp = struct.pack(">Q", int(time.time() * 1e6) if t_us is None else t_us)
+        stamp = _TLOG_STAMP.pack(int(time.time() * 1e6) if t_us is None else t_us)
+        with self._lock:
+            if self._file.closed:
+                return
+            self._pending += (stamp, packet)
+            self.records += 1
+            if len(self._pending) >= 2 * self.BATCH:
+                self._write_pending()
+
+    def flush(self) -> None:
         with self._lock:
             if not self._file.closed:
-                self._file.write(stamp + packet)
-                self.records += 1
+                self._write_pending()
+                self._file.flush()
+
+    def _write_pending(self) -> None:
+        self._file.write(b"".join(self._pending))
+        self._pending.clear()
 
     def close(self) -> None:
         with self._lock:
-            self._file.close()
+            if not self._file.closed:
+                self._write_pending()
+                self._file.close()
 
 
 # --- message builders and readers (frames: NED / FRD, quaternion [w, x, y, z]) ---------
