@@ -231,12 +231,11 @@ class FlightLoop:
     def _wait(self) -> None:
         """Until some input arrives, or 50 ms.
 
-        Polls without sleeping from ``SPIN_LEAD_S`` before the next tick is due until a
-        period after; sleeps in select() on the MAVLink socket otherwise, in slices of
-        ``SLEEP_SLICE_S`` (Zenoh samples cannot wake it: see ``PlantStateSubscriber``).
+        Polls without sleeping from ``SPIN_LEAD_S`` before the next tick is due until
+        ``SPIN_LIMIT_S`` after; sleeps in select() on the MAVLink socket otherwise, in slices
+        of ``SLEEP_SLICE_S`` (Zenoh samples cannot wake it: see ``PlantStateSubscriber``).
         """
         end = time.monotonic_ns() + 50_000_000
-        period_ns = int(self.period * 1e9)
         while not self._poll():
             now = time.monotonic_ns()
             if now >= end:
@@ -244,7 +243,7 @@ class FlightLoop:
             spin_from = self.next_tick_ns - int(SPIN_LEAD_S * 1e9)
             if now < spin_from:
                 select.select([self.links], [], [], min(SLEEP_SLICE_S, (spin_from - now) / 1e9))
-            elif now > self.next_tick_ns + period_ns:  # the tick is late: stop spinning for it
+            elif now > self.next_tick_ns + SPIN_LIMIT_S * 1e9:  # the tick is late: stop spinning for it
                 select.select([self.links], [], [], SLEEP_SLICE_S)
             else:
                 os.sched_yield()
