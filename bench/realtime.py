@@ -63,7 +63,9 @@ def main(argv=None) -> int:
         s = run_demo(DemoConfig(system=system, duration_s=args.duration, out=args.out / f"run{k}", plots=False,
                                 progress=False))
         lat = s["loop_latency_ms"]
-        periods = int(args.duration * 200)
+        # the control periods of the whole flight, the return to the stand and the hold included
+        plant = json.loads((args.out / f"run{k}" / "plant_stats.json").read_text())
+        periods = int(round((plant["flight_ended_s"] - plant["flight_started_s"]) * 200))
         rows.append(dict(rms_mm=1e3 * s["payload_position_rms_m"], p50=lat["p50"], p99=lat["p99"], max=lat["max"],
                          missed=s["missed_control_periods"], periods=periods, compute_p50=s["compute_ms"]["p50"],
                          outcome=s["outcome"]))
