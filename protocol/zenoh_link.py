@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import struct
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -193,8 +194,6 @@ class PlantStateSubscriber:
 
     def poll(self) -> bool:
         """Decode every sample waiting; True if a newer payload or link sample came."""
-        import time
-
         links = self._newest(self._links_sub, lambda data: decode_links(data, self._n), self.links)
         if links is not None:
             self.links, self.links_arrival_ns = links, time.monotonic_ns()
