@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol.system import System
 
-from .loop import FlyConfig, fly
+from .loop import FlyConfig, GroundStation
 from .metrics import tracking_errors
 
 
@@ -38,8 +38,8 @@ class DemoConfig:
     lockstep: bool = False
     out: Path = Path("runs/demo")
     plots: bool = True
-    gcs_port: int = 0              # 0: a free port (the demo is self-contained); 14550 is the convention
-    zenoh_endpoint: str | None = None
+    gcs_port: int = 0              # 0: any free port (the demo is self-contained); 14550 is the convention
+    zenoh_endpoint: str | None = None  # None: a Unix socket of the run's own
     feedforward: str = "closed_loop"
     plant_args: tuple = ()
     progress: bool = True
@@ -48,67 +48,41 @@ class DemoConfig:
     compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
 
 
-def free_udp_ports(count: int) -> list[int]:
-    """``count`` distinct free UDP ports on 127.0.0.1: all held open until all are chosen (one at a
-    time, the kernel may hand out the same port twice)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
-    try:
-        for sock in socks:
-            sock.bind(("127.0.0.1", 0))
-        return [sock.getsockname()[1] for sock in socks]
-    finally:
-        for sock in socks:
-            sock.close()
-
-
-def free_udp_port() -> int:
-    return free_udp_ports(1)[0]
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def run_demo(config: DemoConfig) -> dict:
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    gcs_port, *vehicle_ports = free_udp_ports(config.system.n + 1)
-    gcs_port = config.gcs_port or gcs_port
-    endpoint = config.zenoh_endpoint or f"tcp/127.0.0.1:{free_tcp_port()}"
     stats_file = out / "plant_stats.json"
-    ports = ",".join(str(p) for p in vehicle_ports)
-    cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", config.system_name, "--gcs", f"127.0.0.1:{gcs_port}",
-           "--vehicle-ports", ports, "--zenoh-listen", endpoint, "--stats-file", str(stats_file), *config.plant_args]
-    if config.lockstep:
-        cmd.append("--lockstep")
-    if config.impair:
-        cmd += ["--impair", config.impair]
-    if config.initial_position is not None:
-        cmd += ["--initial-position", *(str(v) for v in config.initial_position)]
-    plant_log = open(out / "plant.log", "w")
-    plant = subprocess.Popen(cmd, stdout=plant_log, stderr=subprocess.STDOUT)
-    try:
-        fly_config = FlyConfig(
-            system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", gcs_port),
-            zenoh_connect=(endpoint,), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
-            progress=config.progress, compensate_s=compensation_s(config),
-            # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
-            # keeps the run exact and deterministic; in real time a control period is all there is.
-            input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
-            attitude_wait_s=LOCKSTEP_ATTITUDE_WAIT_S if config.lockstep else None,
-        )
-        result = fly(fly_config)
-    finally:
-        if plant.poll() is None:
-            plant.send_signal(signal.SIGINT)
-            try:
-                plant.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                plant.kill()
-                plant.wait()
-        plant_log.close()
+    fly_config = FlyConfig(
+        system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", config.gcs_port),
+        zenoh_connect=(), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
+        progress=config.progress, compensate_s=compensation_s(config),
+        # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
+        # keeps the run exact and deterministic; in real time a control period is all there is.
+        input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
+        attitude_wait_s=LOCKSTEP_ATTITUDE_WAIT_S if config.lockstep else None,
+    )
+    # No port is chosen free and handed on: the ground station binds its own UDP port first and
+    # the plant is pointed at it, the vehicles bind any free port (the ground station learns them
+    # from their packets), and Zenoh runs over a Unix socket in a directory of this run's own.
+    with tempfile.TemporaryDirectory(prefix="payload-sitl-") as private:
+        endpoint = config.zenoh_endpoint or f"unixsock-stream/{Path(private) / 'zenoh.sock'}"
+        fly_config.zenoh_connect = (endpoint,)
+        with GroundStation(fly_config) as station:
+            cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", config.system_name,
+                   "--gcs", "%s:%d" % station.mavlink_address, "--vehicle-ports", ",".join(["0"] * config.system.n),
+                   "--zenoh-listen", endpoint, "--stats-file", str(stats_file), "-v", *config.plant_args]
+            if config.lockstep:
+                cmd.append("--lockstep")
+            if config.impair:
+                cmd += ["--impair", config.impair]
+            if config.initial_position is not None:
+                cmd += ["--initial-position", *(str(v) for v in config.initial_position)]
+            with open(out / "plant.log", "w") as plant_log:
+                plant = subprocess.Popen(cmd, stdout=plant_log, stderr=subprocess.STDOUT)
+                try:
+                    result = station.fly(plant_gone=lambda: _exit_reason(plant, out / "plant.log"))
+                finally:
+                    _stop(plant)
     plant_stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
     summary = summarize(config, result, plant_stats)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -120,6 +94,25 @@ def run_demo(config: DemoConfig) -> dict:
             plot_errors(config.system, result.log, out / "fig3_errors.png")
             plot_views(config.system, result.log, out / "fig2_views.png")
     return summary
+
+
+def _exit_reason(plant: subprocess.Popen, log_path: Path) -> str | None:
+    """Why the plant is gone (its exit code and last log line), or None while it runs."""
+    code = plant.poll()
+    if code is None:
+        return None
+    lines = [line for line in log_path.read_text(errors="replace").splitlines() if line.strip()]
+    return f"sitl-plant exited with code {code}" + (f" ({lines[-1].strip()})" if lines else "") + f", see {log_path}"
+
+
+def _stop(plant: subprocess.Popen) -> None:
+    if plant.poll() is None:
+        plant.send_signal(signal.SIGINT)
+        try:
+            plant.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            plant.kill()
+            plant.wait()
 
 
 def compensation_s(config: DemoConfig) -> float:

@@ -83,7 +83,8 @@ class FlyConfig:
     zenoh_listen: tuple = ()
     zenoh_config_file: str | None = None
     zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
-    connect_timeout_s: float = 15.0
+    connect_timeout_s: float = 15.0  # for the vehicles and the plant's samples, counted from the plant's readiness
+    startup_timeout_s: float = 300.0  # longest wait for a plant that says it is starting (see _wait_for_everything)
     return_s: float = 4.0          # smooth move back to the stand after the trajectory
     hold_s: float = 1.0            # hover over the stand before disarming
     feedforward: str = "closed_loop"
@@ -121,31 +122,79 @@ class FlightResult:
     lost_vehicles: list = field(default_factory=list)  # what was lost, when, rank(P) of the rest, what was done
 
 
+class GroundStation:
+    """One flight's MAVLink socket and Zenoh session, bound and opened before anything is waited for.
+
+    So a plant started afterwards can be pointed at the socket the ground station already holds
+    (:attr:`mavlink_address`, any free port when ``bind`` has port 0): no free port is chosen,
+    closed and hoped for. A context manager; :meth:`fly` flies once.
+    """
+
+    def __init__(self, config: FlyConfig):
+        import zenoh
+
+        self.config = config
+        s = config.system
+        self.tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
+        self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog)
+        try:
+            self.session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
+                                                                config.zenoh_config_file))
+            self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
+        except Exception:
+            self.links.close()
+            raise
+
+    @property
+    def mavlink_address(self) -> tuple[str, int]:
+        return self.links.endpoint.address
+
+    def fly(self, plant_gone=None) -> FlightResult:
+        """Wait for the vehicles and the plant, set the vehicles up, fly, land.
+
+        ``plant_gone``: for a plant this process started, a function that returns why it is
+        gone (it exited) or None while it runs; the wait for its start then ends at once.
+        """
+        # Compiled (or loaded from numba's cache) before any vehicle is armed: on a cold cache this
+        # takes tens of seconds, which armed vehicles would spend waiting for setpoints.
+        ctrl = Controller(self.config.system, feedforward=self.config.feedforward)
+        _wait_for_everything(self.config, self.links, self.inputs, plant_gone)
+        _set_up(self.config, self.links)
+        return FlightLoop(self.config, self.links, self.inputs, ctrl).run()
+
+    def close(self) -> None:
+        self.inputs.close()
+        self.session.close()
+        self.links.close()
+        if self.tlog is not None:
+            self.tlog.close()
+
+    def __enter__(self) -> "GroundStation":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def fly(config: FlyConfig) -> FlightResult:
-    import zenoh
-
-    s = config.system
-    ids = [int(v) for v in s.vehicle_ids]
-    tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
-    links = VehicleLinks(ids, config.bind, tlog)
-    session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
-                                                   config.zenoh_config_file))
-    inputs = zenoh_link.PlantStateSubscriber(session, config.zenoh_prefix, s.n)
-    try:
-        _wait_for_everything(config, links, inputs)
-        _set_up(config, links)
-        return FlightLoop(config, links, inputs).run()
-    finally:
-        inputs.close()
-        session.close()
-        links.close()
-        if tlog is not None:
-            tlog.close()
+    """Fly a plant (or real vehicles) that is already running or starting."""
+    with GroundStation(config) as station:
+        return station.fly()
 
 
-def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs) -> None:
-    deadline = time.monotonic() + config.connect_timeout_s
+def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_gone=None) -> None:
+    """Until every vehicle's HEARTBEAT and attitude and the payload and link samples are in.
+
+    The connect timeout counts from when the plant is ready, not from our start: while the
+    plant says it is starting (its ``starting`` liveliness token: it compiles its kernels on
+    first use), or, for a plant this process started, until it says it is ready, the wait goes
+    on, up to ``startup_timeout_s``. A plant that exits ends the wait at once, with its reason.
+    """
+    started = time.monotonic()
+    deadline = started + config.connect_timeout_s
     keys = zenoh_link.keys(config.zenoh_prefix)
+    presence = inputs.presence
+    told = False
     while True:
         links.service()
         inputs.poll()
@@ -162,7 +211,24 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs) -> None
             missing.append(f"no link samples on Zenoh key {keys.links}")
         if not missing:
             return
-        if time.monotonic() > deadline:
+        if plant_gone is not None and (reason := plant_gone()):
+            raise ConnectionTimeout(f"{reason}; " + "; ".join(missing))
+        now = time.monotonic()
+        starting = not presence.ready and (presence.starting or plant_gone is not None)
+        if starting:
+            if now - started > config.startup_timeout_s:
+                raise ConnectionTimeout(f"the plant did not get ready within {config.startup_timeout_s:g} s "
+                                        f"(liveliness token {keys.alive} never appeared); " + "; ".join(missing))
+            if not told and now - started > 1.0:
+                told = True
+                log.warning("waiting for the plant to get ready (on first use it compiles its kernels, "
+                            "about half a minute)")
+            deadline = now + config.connect_timeout_s
+        elif now > deadline:
+            if payload is None and not presence.ready:
+                endpoints = ", ".join(config.zenoh_connect or config.zenoh_listen) or config.zenoh_config_file
+                missing.append(f"no plant on Zenoh either (no liveliness token {keys.alive} via {endpoints}): "
+                               "is sitl-plant running, with this endpoint and prefix?")
             raise ConnectionTimeout(f"after {config.connect_timeout_s:g} s: " + "; ".join(missing))
         time.sleep(0.01)
 
@@ -184,10 +250,10 @@ def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
 class FlightLoop:
     """One flight's control cycles; see the module docstring for the sequence."""
 
-    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs):
+    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, ctrl: Controller):
         self.config, self.links, self.inputs = config, links, inputs
         s = self.system = config.system
-        self.ctrl = Controller(s, feedforward=config.feedforward)
+        self.ctrl = ctrl
         self.stand = inputs.latest()[0].x0.copy()
         self.trajectory = (Hover(position=tuple(self.stand + np.array([0.0, 0.0, -0.5])))
                            if config.trajectory == "hover" else named(config.trajectory))

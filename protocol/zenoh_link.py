@@ -77,12 +77,14 @@ class LinkSample:
 class Keys:
     payload: str
     links: str
-    alive: str
+    alive: str      # liveliness: the plant is ready (kernels compiled, sockets bound) and publishing
+    starting: str   # liveliness: the plant is up but not ready yet (compiling its kernels on first use)
 
 
 def keys(prefix: str = DEFAULT_PREFIX) -> Keys:
-    """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, liveliness ``<prefix>/alive``."""
-    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive")
+    """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, and the liveliness
+    tokens ``<prefix>/alive`` (ready) and ``<prefix>/starting`` (up, not ready yet)."""
+    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive", f"{prefix}/starting")
 
 
 def encode_payload(h: Header, x0, v0, R0, Omega0) -> bytes:
@@ -144,11 +146,20 @@ def decode_links(data: bytes, expected_links: int | None = None) -> LinkSample:
     return LinkSample(h, q, omega, tension, rec["slack_events"].copy())
 
 
+# Zenoh retries a connect endpoint that is not there yet with a back-off of 1 s doubling to 4 s
+# (its defaults, connect/retry). A ground controller started beside a plant that is still starting
+# then connected up to 3.5 s after the plant began to listen (measured here), past a fixed connect
+# wait: the second failure of `make demo` on a fresh clone. Retrying every 50 ms growing to 0.5 s
+# connects within half a second of the peer appearing, and costs nothing (one connect attempt).
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
+
+
 def session_config(listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | Path | None = None):
     """A Zenoh config: a JSON5 file if given, else peer mode without multicast scouting.
 
     The plant listens (default ``tcp/127.0.0.1:7447``) and the ground controller
-    connects, so no router is needed.
+    connects, so no router is needed; a connect endpoint not yet there is retried
+    every 50 ms to 0.5 s (``CONNECT_RETRY``).
     """
     import zenoh
 
@@ -158,8 +169,44 @@ def session_config(listen: list[str] | None = None, connect: list[str] | None = 
     if listen:
         doc["listen"] = {"endpoints": list(listen)}
     if connect:
-        doc["connect"] = {"endpoints": list(connect)}
+        doc["connect"] = {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)}
     return zenoh.Config.from_json5(json.dumps(doc))
+
+
+class PlantPresence:
+    """Whether a plant is there, from its liveliness tokens: ``ready`` once it publishes, ``starting``
+    while it is up but still getting ready (both False when no plant is reachable).
+
+    Updated on Zenoh's thread (liveliness is rare and the callback only sets a flag).
+    """
+
+    def __init__(self, session, prefix: str):
+        k = keys(prefix)
+        self.ready = False
+        self.starting = False
+        self._subs = [session.liveliness().declare_subscriber(k.alive, self._on_ready, history=True),
+                      session.liveliness().declare_subscriber(k.starting, self._on_starting, history=True)]
+
+    def _on_ready(self, sample):
+        self.ready = _is_put(sample)
+
+    def _on_starting(self, sample):
+        self.starting = _is_put(sample)
+
+    def close(self):
+        _undeclare(self._subs)
+
+
+def _is_put(sample) -> bool:
+    return str(sample.kind).endswith("PUT")
+
+
+def _undeclare(entities) -> None:
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except Exception:  # the session may already be closed
+            pass
 
 
 class PlantStateSubscriber:
@@ -186,11 +233,10 @@ class PlantStateSubscriber:
         self.links_arrival_ns = 0
         self.bad_samples = 0
         self.stale_samples = 0
-        self.alive: bool | None = None
+        self.presence = PlantPresence(session, prefix)
         self._payload_sub = session.declare_subscriber(k.payload, zenoh.handlers.RingChannel(self.RING_DEPTH))
         self._links_sub = session.declare_subscriber(k.links, zenoh.handlers.RingChannel(self.RING_DEPTH))
-        self._subs = [self._payload_sub, self._links_sub,
-                      session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)]
+        self._subs = [self._payload_sub, self._links_sub]
 
     def poll(self) -> bool:
         """Decode every sample waiting; True if a newer payload or link sample came."""
@@ -218,16 +264,10 @@ class PlantStateSubscriber:
             newest = decoded
         return newest
 
-    def _on_alive(self, sample):
-        self.alive = str(sample.kind).endswith("PUT")
-
     def latest(self) -> tuple[PayloadSample | None, LinkSample | None]:
         """The newest samples decoded so far (by :meth:`poll`)."""
         return self.payload, self.links
 
     def close(self):
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except Exception:  # the session may already be closed
-                pass
+        self.presence.close()
+        _undeclare(self._subs)

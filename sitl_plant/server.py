@@ -99,7 +99,7 @@ class PlantServer:
     def __init__(self, config: PlantConfig):
         self.config = config
         self.system = s = config.system
-        self.plant = CompiledPlant(s)  # the model, compiled; sitl_plant.integrator.step is its reference
+        self.plant: CompiledPlant | None = None  # compiled in run(), once a ground controller can see us start
         n = s.n
         self.dt = 1.0 / config.physics_rate_hz
         self.steps_per_tick = int(round(config.physics_rate_hz / config.telemetry_rate_hz))
@@ -173,9 +173,16 @@ class PlantServer:
         keys = zenoh_link.keys(cfg.zenoh_prefix)
         session = zenoh.open(zenoh_link.session_config(list(cfg.zenoh_listen), list(cfg.zenoh_connect), cfg.zenoh_config_file))
         try:
+            # Up but not ready: on a cold numba cache the kernels take tens of seconds to compile, and
+            # a ground controller waiting for us can tell that from "no plant there" by this token.
+            starting = session.liveliness().declare_token(keys.starting)
+            started = time.monotonic()
+            self.plant = CompiledPlant(self.system)  # the model, compiled; sitl_plant.integrator.step is its reference
+            log.info("kernels ready in %.1f s", time.monotonic() - started)
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
             self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
             token = session.liveliness().declare_token(keys.alive)
+            starting.undeclare()
             receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
             receiver.start()
             log.info("plant up: %d vehicles at %s, GCS %s, zenoh %s, %s", self.system.n, self.vehicle_addresses,

@@ -5,21 +5,46 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
+import socket
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from gcs.demo import free_udp_ports
+import zenoh
+
 from gcs.vehicles import VehicleLinks
+from protocol import zenoh_link
+
+# How long a plant may take to get ready: on a cold numba cache it compiles its kernels first
+# (about 20 s alone, 40 s beside another compiling process on 2 cores).
+PLANT_STARTUP_TIMEOUT_S = 300.0
+
+
+def free_udp_ports(count: int) -> list[int]:
+    """``count`` distinct free UDP ports on 127.0.0.1, for programs that must be given a port to bind
+    (MAVProxy's udpin, the relay): all held open until all are chosen, or the kernel may hand out
+    the same port twice."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(count)]
+    try:
+        for sock in socks:
+            sock.bind(("127.0.0.1", 0))
+        return [sock.getsockname()[1] for sock in socks]
+    finally:
+        for sock in socks:
+            sock.close()
+
+
+def free_udp_port() -> int:
+    return free_udp_ports(1)[0]
 
 
 @dataclass
 class Plant:
     process: subprocess.Popen
     gcs_port: int
-    vehicle_ports: list
+    vehicle_ports: list | None  # None: any free ports (the plant's vehicles' addresses come with their packets)
     zenoh_endpoint: str
     stats_file: Path
     log_file: Path
@@ -36,17 +61,19 @@ class Plant:
 
 @contextlib.contextmanager
 def running_plant(tmp_path: Path, *args: str, n: int = 3):
-    gcs_port, *ports = free_udp_ports(n + 1)
+    """A ``sitl-plant`` process, yielded once it says it is ready (its Zenoh liveliness token)."""
+    gcs_port = free_udp_port()
     endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
     stats = tmp_path / "plant_stats.json"
     log = tmp_path / "plant.log"
     cmd = [sys.executable, "-m", "sitl_plant.cli", "--gcs", f"127.0.0.1:{gcs_port}",
-           "--vehicle-ports", ",".join(map(str, ports)), "--zenoh-listen", endpoint,
+           "--vehicle-ports", ",".join(["0"] * n), "--zenoh-listen", endpoint,
            "--stats-file", str(stats), "-v", *args]
     with open(log, "w") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
-    plant = Plant(proc, gcs_port, ports, endpoint, stats, log)
+    plant = Plant(proc, gcs_port, None, endpoint, stats, log)
     try:
+        _wait_until_ready(plant)
         yield plant
     finally:
         if proc.poll() is None:
@@ -56,6 +83,24 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3):
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+def _wait_until_ready(plant: Plant) -> None:
+    """Until the plant's ``alive`` token is up; fails at once, with its log, if it exits first."""
+    with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
+        presence = zenoh_link.PlantPresence(session, zenoh_link.DEFAULT_PREFIX)
+        deadline = time.monotonic() + PLANT_STARTUP_TIMEOUT_S
+        try:
+            while not presence.ready:
+                if plant.process.poll() is not None:
+                    raise RuntimeError(f"sitl-plant exited with code {plant.process.returncode}:\n"
+                                       f"{plant.log_file.read_text()}")
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"sitl-plant not ready after {PLANT_STARTUP_TIMEOUT_S:g} s:\n"
+                                       f"{plant.log_file.read_text()}")
+                time.sleep(0.01)
+        finally:
+            presence.close()
 
 
 def connect(plant: Plant, ids=(1, 2, 3), timeout_s: float = 10.0) -> VehicleLinks:

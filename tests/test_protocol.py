@@ -215,7 +215,7 @@ def test_a_udp_port_already_bound_is_refused_by_name():
 
 
 def test_free_udp_ports_are_distinct():
-    from gcs.demo import free_udp_ports
+    from .sitl_helpers import free_udp_ports
 
     ports = free_udp_ports(50)
     assert len(set(ports)) == 50

@@ -12,11 +12,10 @@ import time
 import numpy as np
 import pytest
 
-from gcs.demo import free_udp_port
 from protocol.mavlink_link import mavlink
 from protocol.relay import Relay, RelayConfig, main, mavlink_system_id
 
-from .sitl_helpers import running_plant
+from .sitl_helpers import free_udp_port, running_plant
 
 
 def _heartbeat(system_id: int) -> bytes:

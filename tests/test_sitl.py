@@ -183,7 +183,7 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
         with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
             sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
             deadline = time.monotonic() + 10
-            while (sub.payload is None or sub.links is None or sub.alive is None) and time.monotonic() < deadline:
+            while (sub.payload is None or sub.links is None or not sub.presence.ready) and time.monotonic() < deadline:
                 time.sleep(0.02)
                 sub.poll()
             first = sub.payload.header.seq
@@ -197,7 +197,7 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
                 time.sleep(0.01)
                 sub.poll()
             assert sub.bad_samples >= 1
-            assert sub.alive is True
+            assert sub.presence.ready and not sub.presence.starting
             sub.close()
     np.testing.assert_allclose(payload.x0, [1.0, 4.8, 0.0])
     assert payload.header.phase == zenoh_link.PHASE_HELD
