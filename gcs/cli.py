@@ -46,9 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
     fly_p.add_argument("--compensate", type=float, default=0.0, metavar="MS",
                        help="known delay to predict the state over, ms (default 0)")
-    fly_p.add_argument("--input-wait", type=float, default=4.0, metavar="MS",
-                       help="how long a cycle waits for the rest of a tick's inputs, ms (default 4; "
-                            "use ~50 against a plant in lockstep)")
+    fly_p.add_argument("--input-wait", type=float, default=None, metavar="MS",
+                       help="how long a cycle waits for the rest of a tick's inputs, ms (default 4; 500 with --lockstep)")
+    fly_p.add_argument("--lockstep", action="store_true",
+                       help="the plant runs in lockstep (sitl-plant --lockstep): it holds its clock while it waits for us")
     fly_p.add_argument("--stale-after", type=float, default=0.2, metavar="S",
                        help="an input this far behind the newest is flagged stale (default 0.2)")
     fly_p.add_argument("--max-input-age", type=float, default=1.5, metavar="S",
@@ -136,7 +137,7 @@ def _fly(args, system) -> int:
         bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
-        input_wait_s=args.input_wait / 1e3, lost_after_s=args.lost_after, land_wait_s=args.land_wait,
+        lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
     ))
     if args.log_npz and result.log is not None:
@@ -144,6 +145,16 @@ def _fly(args, system) -> int:
     print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
           f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
     return 0 if result.outcome == "landed" else 1
+
+
+def _input_waits(args) -> dict:
+    from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig
+
+    if args.input_wait is not None:
+        return dict(input_wait_s=args.input_wait / 1e3)
+    if args.lockstep:
+        return dict(input_wait_s=LOCKSTEP_INPUT_WAIT_S, attitude_wait_s=LOCKSTEP_ATTITUDE_WAIT_S)
+    return dict(input_wait_s=FlyConfig.input_wait_s)
 
 
 def _sweep(args) -> int:

@@ -20,14 +20,8 @@ import numpy as np
 
 from protocol.system import System
 
-from .loop import FlyConfig, GroundStation
+from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig, GroundStation
 from .metrics import tracking_errors
-
-
-LOCKSTEP_INPUT_WAIT_S = 0.5  # the plant's own lockstep timeout; this machine stalls for up to ~0.25 s
-# In lockstep, how long a cycle waits for a vehicle's attitude once the tick's Zenoh samples are in:
-# the plant sent it before them, so it is in the socket already unless its link dropped or delayed it.
-LOCKSTEP_ATTITUDE_WAIT_S = 0.005
 
 
 @dataclass
@@ -55,7 +49,7 @@ def run_demo(config: DemoConfig) -> dict:
     fly_config = FlyConfig(
         system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", config.gcs_port),
         zenoh_connect=(), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
-        progress=config.progress, compensate_s=compensation_s(config),
+        progress=config.progress, compensate_s=compensation_s(config), lockstep=config.lockstep,
         # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
         # keeps the run exact and deterministic; in real time a control period is all there is.
         input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
@@ -159,6 +153,7 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),
         "input_events": result.events,
         "lost_vehicles": result.lost_vehicles,
+        "vehicle_clocks": result.clocks,
         "input_counters": result.counters,
         "vehicle_setpoint_timeouts": [v["setpoint_timeouts"] for v in vehicles],
     })

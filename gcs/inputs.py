@@ -1,7 +1,8 @@
 """Freshness of the ground controller's inputs: every vehicle's telemetry, the payload and link samples.
 
-Ages are measured on the plant's clock: the newest time any input carries is
-"now", and each input's age is how far behind that it is. An input older than
+Ages are measured on the reference clock (the payload samples'; each vehicle's
+clock is mapped onto it, see :mod:`.clocks`): the newest time any input carries
+is "now", and each input's age is how far behind that it is. An input older than
 ``stale_after_s`` is flagged (and unflagged when it is fresh again), with an
 event that says so.
 """
@@ -28,9 +29,10 @@ class InputHealth:
     def __post_init__(self):
         self.stale = {name: False for name in self.names}
 
-    def update(self, times: dict, flight_time: float) -> dict:
-        """``times`` maps input name -> newest sample time (s, plant clock); returns name -> age (s)."""
-        now = max(times.values())
+    def update(self, times: dict, flight_time: float, now: float | None = None) -> dict:
+        """``times`` maps input name -> newest sample time (s, reference clock); returns name -> age (s),
+        measured from ``now`` (default the newest time given)."""
+        now = max(times.values()) if now is None else now
         ages = {name: now - t for name, t in times.items()}
         for name, age in ages.items():
             stale = age > self.stale_after_s

@@ -34,6 +34,7 @@ from protocol.mavlink_link import TlogWriter, mavlink
 from protocol.state import SystemState
 from protocol.system import System, allocation_rank, normalized_from_thrust
 
+from .clocks import ReferenceClock
 from .control import ControlError, Controller
 from .metrics import FlightLog
 from .inputs import InputHealth, links_from_vehicles
@@ -47,6 +48,19 @@ log = logging.getLogger("gcs")
 POSITION_RATE_HZ = 50.0
 GAP_INPUT_WAIT_S = 0.002
 
+# Clock mapping (see .clocks): TIMESYNC every 0.2 s while waiting to fly, then every 40th cycle
+# (5 Hz at 200 Hz) that has its payload sample, just before that cycle's setpoints: a plant in
+# lockstep is then holding its clock at the state's time, so the exchange is exact. A vehicle that has not answered within
+# TIMESYNC_WAIT_S of everything else being there is timed by arrival instead.
+TIMESYNC_WAIT_PERIOD_S = 0.2
+TIMESYNC_WAIT_S = 3.0
+TIMESYNC_EVERY_CYCLES = 40
+CLOCK_SYNC_WAIT_S = 0.05  # see FlightLoop._sync_clocks_exactly
+# A vehicle's sample time on the reference clock is good to a millisecond or so (its stamp is in
+# whole ms, and the clock mapping is an estimate): it belongs to a tick within this of the tick's
+# time (ticks are 5 ms apart), and a lag behind the payload sample this small is not compensated.
+CLOCK_TOLERANCE_MS = 2
+
 # Waiting for inputs. A thread woken from sleep on a 2-core virtual machine starts 0.1-0.3 ms late
 # (an idle virtual CPU halts, and waking it goes through the host), which is most of a 1 ms latency
 # budget. So around the time the next tick is due, and for the first SPIN_LIMIT_S while a tick is
@@ -56,6 +70,15 @@ GAP_INPUT_WAIT_S = 0.002
 SPIN_LEAD_S = 0.0005
 SPIN_LIMIT_S = 0.002
 SLEEP_SLICE_S = 0.001
+
+
+# Against a plant in lockstep: it waits for us, so waiting longer for a late sample costs nothing and
+# keeps the run exact and deterministic (in real time a control period is all there is). 0.5 s is the
+# plant's own lockstep timeout; this machine stalls for up to ~0.25 s.
+LOCKSTEP_INPUT_WAIT_S = 0.5
+# In lockstep, how long a cycle waits for a vehicle's attitude once the tick's Zenoh samples are in:
+# the plant sent it before them, so it is in the socket already unless its link dropped or delayed it.
+LOCKSTEP_ATTITUDE_WAIT_S = 0.005
 
 
 class ConnectionTimeout(RuntimeError):
@@ -84,6 +107,7 @@ class FlyConfig:
     zenoh_config_file: str | None = None
     zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
     connect_timeout_s: float = 15.0  # for the vehicles and the plant's samples, counted from the plant's readiness
+    lockstep: bool = False         # the plant holds its clock while it waits for our setpoints (sitl-plant --lockstep)
     startup_timeout_s: float = 300.0  # longest wait for a plant that says it is starting (see _wait_for_everything)
     return_s: float = 4.0          # smooth move back to the stand after the trajectory
     hold_s: float = 1.0            # hover over the stand before disarming
@@ -120,6 +144,7 @@ class FlightResult:
     events: list = field(default_factory=list)      # (flight time, text): inputs going stale and fresh
     counters: dict = field(default_factory=dict)
     lost_vehicles: list = field(default_factory=list)  # what was lost, when, rank(P) of the rest, what was done
+    clocks: dict = field(default_factory=dict)  # vehicle id -> its clock against the reference (.clocks)
 
 
 class GroundStation:
@@ -136,13 +161,14 @@ class GroundStation:
         self.config = config
         s = config.system
         self.tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
-        self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog)
+        self.session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
+                                                            config.zenoh_config_file))
         try:
-            self.session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
-                                                                config.zenoh_config_file))
             self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
+            self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog,
+                                      ReferenceClock(self.inputs, config.lockstep))
         except Exception:
-            self.links.close()
+            self.session.close()
             raise
 
     @property
@@ -195,9 +221,12 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
     keys = zenoh_link.keys(config.zenoh_prefix)
     presence = inputs.presence
     told = False
+    next_sync = 0.0
+    sync_deadline = None  # set once all else is in: vehicles that never answer TIMESYNC are timed by arrival
     while True:
         links.service()
         inputs.poll()
+        links.reference.observe()
         payload, link_sample = inputs.latest()
         missing = []
         if no_hb := links.missing_heartbeats():
@@ -210,7 +239,20 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
         if link_sample is None:
             missing.append(f"no link samples on Zenoh key {keys.links}")
         if not missing:
-            return
+            # Clocks last, polling often: the mapping takes the newest payload sample's arrival (as we
+            # saw it) for the reference's time then, and a late look would skew it.
+            if time.monotonic() >= next_sync:
+                next_sync = time.monotonic() + TIMESYNC_WAIT_PERIOD_S
+                links.request_timesync(list(links.vehicles))
+            unsynced = links.unsynced()
+            if not unsynced:
+                return
+            sync_deadline = sync_deadline or time.monotonic() + TIMESYNC_WAIT_S
+            if time.monotonic() >= sync_deadline:
+                log.warning("vehicle(s) %s do not answer TIMESYNC: their telemetry is timed by its arrival", unsynced)
+                return
+            time.sleep(0.001)
+            continue
         if plant_gone is not None and (reason := plant_gone()):
             raise ConnectionTimeout(f"{reason}; " + "; ".join(missing))
         now = time.monotonic()
@@ -278,6 +320,7 @@ class FlightLoop:
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
         self.waiting_over_stand = False
+        self.last_phase = None
 
     # -- inputs ----------------------------------------------------------------------
 
@@ -339,7 +382,7 @@ class FlightLoop:
             self._poll()
             link_sample = self.inputs.latest()[1]
             links_in = link_sample.header.seq >= payload.header.seq
-            if links_in and all(v.attitude_time_ms >= tick_ms for v in keeping_up):
+            if links_in and all(v.attitude_time_ms >= tick_ms - CLOCK_TOLERANCE_MS for v in keeping_up):
                 return
             now = time.monotonic_ns()
             if links_in and cfg.attitude_wait_s is not None:
@@ -364,7 +407,8 @@ class FlightLoop:
         while True:
             self._poll()  # read before the clock, as in _complete_tick
             payload = self.inputs.latest()[0]
-            if payload.header.seq > self.last_payload_seq and int(round(payload.header.sim_time * 1000)) >= tick_ms:
+            if (payload.header.seq > self.last_payload_seq
+                    and int(round(payload.header.sim_time * 1000)) >= tick_ms - CLOCK_TOLERANCE_MS):
                 return True
             if time.monotonic_ns() >= deadline:
                 return False
@@ -383,7 +427,8 @@ class FlightLoop:
                 new_payload = (payload.header.seq > self.last_payload_seq
                                and int(round(payload.header.sim_time * 1000)) > self.last_cycle_ms)
                 newest_attitude_ms = max(v.attitude_time_ms for v in self.vehicles)
-                new_attitude = newest_attitude_ms > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000)))
+                new_attitude = (newest_attitude_ms - CLOCK_TOLERANCE_MS
+                                > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000))))
                 if not new_payload and new_attitude:
                     # Vehicles report a newer tick than the payload: give its payload sample a moment.
                     new_payload = self._await_payload(newest_attitude_ms)
@@ -406,6 +451,9 @@ class FlightLoop:
                 self._expect_next_tick(state_ms, new_payload)
                 self.in_gap = not new_payload
                 phase = payload.header.phase
+                if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
+                    self._sync_clocks_exactly()  # before any of this tick's vehicle times is looked at
+                self.last_phase = phase
                 if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
                     outcome = "crashed" if phase == zenoh_link.PHASE_CRASHED else "landed"
                     break
@@ -414,7 +462,11 @@ class FlightLoop:
                 t = payload.header.flight_time
                 if not new_payload:
                     t += state_ms / 1000.0 - payload.header.sim_time
-                ages = self.health.update(self._times(payload, link_sample), t)
+                times = self._times(payload, link_sample)
+                # "Now" is the newest input's time; a vehicle's counts only beyond the clock mapping's
+                # tolerance, so that a mapping a millisecond off cannot make this tick's payload look old.
+                newest_vehicle = max(times[f"vehicle {vid}"] for vid in self.ids) - CLOCK_TOLERANCE_MS / 1e3
+                ages = self.health.update(times, t, now=max(times["payload"], times["links"], newest_vehicle))
                 self._check_lost(t, ages)
                 if self._end_sequence(t):
                     continue
@@ -427,9 +479,30 @@ class FlightLoop:
             print(file=sys.stderr)
         return self._result(outcome)
 
+    def _sync_clocks_exactly(self) -> None:
+        """At the start of a lockstep flight: map every vehicle's clock before the first setpoint.
+
+        While the plant was held it ran in real time, and a TIMESYNC exchange then is good to a
+        few milliseconds at best (the plant's clock and ours do not keep step exactly); the first
+        setpoints must say which state they answer to within half a period, or the plant would
+        take one for another. From now on the plant holds its clock at this state's time until our
+        setpoints arrive, so an exchange now is exact: wait for the answers (a few tenths of a ms
+        here), up to ``CLOCK_SYNC_WAIT_S`` for a link that delays them.
+        """
+        synced = [vid for vid in self.ids if self.links.vehicles[vid].clock.synced]
+        before = {vid: self.links.vehicles[vid].clock.replies for vid in synced}
+        self.links.request_timesync(synced)
+        deadline = time.monotonic() + CLOCK_SYNC_WAIT_S
+        while any(self.links.vehicles[vid].clock.replies == before[vid] for vid in synced):
+            if time.monotonic() > deadline:
+                return
+            if not self.links.service():
+                select.select([self.links], [], [], 0.0005)
+
     def _expect_next_tick(self, state_ms: int, new_payload: bool) -> None:
         """The next tick's first input is due a period after this tick's first one arrived."""
-        arrivals = [v.attitude_arrival_ns for v in self.vehicles if v.attitude_time_ms == state_ms]
+        arrivals = [v.attitude_arrival_ns for v in self.vehicles
+                    if abs(v.attitude_time_ms - state_ms) <= CLOCK_TOLERANCE_MS]
         if new_payload:
             arrivals += [self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns]
         if arrivals:
@@ -547,6 +620,7 @@ class FlightLoop:
     def _cycle(self, t, state_ms, payload, link_sample, ages, phase):
         cfg = self.config
         started = time.perf_counter_ns()
+        self.links.reference.observe()
         self.input_wait.append((time.monotonic_ns() - max(self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns)) / 1e6)
         fresh = [i for i, vid in enumerate(self.ids)
                  if vid not in self.lost and ages[f"vehicle {vid}"] <= cfg.max_input_age_s]
@@ -574,9 +648,11 @@ class FlightLoop:
             else:
                 # Vehicles' attitudes brought up to the payload sample's time (their lag is measured),
                 # then the whole state over the payload sample's own age.
+                resolution = CLOCK_TOLERANCE_MS / 1e3 + 1e-9
                 lag = np.array([ages[f"vehicle {vid}"] - ages["payload"] for vid in self.ids])
+                lag[lag <= resolution] = 0.0
                 now = align_vehicles(measured, lag)
-                if ages["payload"] > 0:
+                if ages["payload"] > resolution:
                     now = predict(self.ctrl, now, self.trajectory, t - ages["payload"], ages["payload"])
             if phase != zenoh_link.PHASE_HELD:
                 # The known delay still to come: the command computed now acts that much later.
@@ -598,6 +674,10 @@ class FlightLoop:
         self.counts["withheld_setpoints"] += len(self.ids) - len(send)
         self.timeline.append((state_ms, max(self.inputs.payload_arrival_ns, self.inputs.links_arrival_ns), time.monotonic_ns()))
         idx = np.array(fresh)
+        if self.counts["cycles"] % TIMESYNC_EVERY_CYCLES == 0 and not gap:
+            # Only with this tick's payload sample in: through a gap in them the reference clock as
+            # we reckon it stands still in lockstep (its newest sample's time), and the exchange would be wrong.
+            self.links.request_timesync(send)
         self.links.send_attitude_targets(send, state_ms, cmd.attitude[idx], cmd.body_rate[idx],
                                          normalized_from_thrust(self.system, cmd.thrust)[idx])
         self.compute.append((time.perf_counter_ns() - started) / 1e6)
@@ -643,6 +723,7 @@ class FlightLoop:
             timeline=self.timeline,
             events=self.health.events,
             lost_vehicles=self.lost_events,
+            clocks={vid: v.clock.summary() for vid, v in zip(self.ids, self.vehicles)},
             counters={**{k: v for k, v in c.items() if k not in ("missed", "saturated", "slack", "control_errors", "cycles")},
                       "stale_zenoh_samples": self.inputs.stale_samples,
                       "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles)},

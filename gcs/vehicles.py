@@ -2,7 +2,10 @@
 
 Works the same against the simulated plant, ArduPilot SITL or real autopilots:
 vehicles are found by their HEARTBEATs (any address), every command is a
-COMMAND_LONG with ``target_system`` set, retried until its COMMAND_ACK.
+COMMAND_LONG with ``target_system`` set, retried until its COMMAND_ACK. Each
+vehicle's telemetry times are its own clock's; :mod:`.clocks` maps them onto the
+reference clock (TIMESYNC), and ``attitude_time_ms``/``position_time_ms`` are on
+that clock.
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
+
+from .clocks import ReferenceClock, VehicleClock
 from protocol.mavlink_link import (
     GCS_COMPONENT_ID, GCS_SYSTEM_ID, GUIDED_NOGPS, TlogWriter, UdpEndpoint, attitude_from_message, attitude_target,
     command_long, gcs_heartbeat, mavlink,
@@ -47,23 +52,41 @@ class VehicleTelemetry:
     custom_mode: int = -1
     attitude: np.ndarray | None = None  # (3, 3) body FRD to NED
     body_rate: np.ndarray | None = None  # (3,) rad/s
-    attitude_time_ms: int = -1
+    attitude_boot_ms: int = -1  # the vehicle's own stamp (its boot clock): orders its samples
+    attitude_arrival_ms: int = -1  # reference time of its arrival, for a vehicle whose clock is not mapped
     attitude_arrival_ns: int = 0
     position: np.ndarray | None = None  # (3,) m NED
     velocity: np.ndarray | None = None
-    position_time_ms: int = -1
+    position_boot_ms: int = -1
+    position_arrival_ms: int = -1
+    clock: VehicleClock = field(default_factory=VehicleClock)
     acks: dict = field(default_factory=dict)  # command id -> (result, arrival ns)
     params: dict = field(default_factory=dict)
     statustext: list = field(default_factory=list)
     stale_samples: int = 0  # telemetry older than what we had, dropped
 
+    # Sample times on the reference clock, mapped when asked (the mapping improves as exchanges come).
+    @property
+    def attitude_time_ms(self) -> int:
+        if self.attitude_boot_ms < 0:
+            return -1
+        return self.clock.reference_ms(self.attitude_boot_ms) if self.clock.synced else self.attitude_arrival_ms
+
+    @property
+    def position_time_ms(self) -> int:
+        if self.position_boot_ms < 0:
+            return -1
+        return self.clock.reference_ms(self.position_boot_ms) if self.clock.synced else self.position_arrival_ms
+
 
 class VehicleLinks:
     """All vehicles of a system behind one local UDP socket (the GCS port, 14550 by default)."""
 
-    def __init__(self, vehicle_ids, bind=("127.0.0.1", 14550), tlog: TlogWriter | None = None):
+    def __init__(self, vehicle_ids, bind=("127.0.0.1", 14550), tlog: TlogWriter | None = None,
+                 reference: ReferenceClock | None = None):
         self.endpoint = UdpEndpoint(bind, GCS_SYSTEM_ID, GCS_COMPONENT_ID, tlog)
         self.vehicles = {int(v): VehicleTelemetry(int(v)) for v in vehicle_ids}
+        self.reference = reference  # None: no reference clock (tests that only talk MAVLink)
         self.unknown_sources = 0
         self.setpoints_sent = 0
         self._next_heartbeat = 0.0
@@ -101,7 +124,7 @@ class VehicleLinks:
             v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             v.custom_mode = int(msg.custom_mode)
         elif kind == "ATTITUDE_QUATERNION":
-            if msg.time_boot_ms <= v.attitude_time_ms:
+            if msg.time_boot_ms <= v.attitude_boot_ms:
                 v.stale_samples += 1
                 return
             attitude, rate = attitude_from_message(msg)
@@ -109,14 +132,18 @@ class VehicleLinks:
                 v.stale_samples += 1
                 return
             v.attitude, v.body_rate = attitude, rate
-            v.attitude_time_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
+            v.attitude_boot_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
+            v.attitude_arrival_ms = self._arrival_ms(rx.arrival_ns)
         elif kind == "LOCAL_POSITION_NED":
-            if msg.time_boot_ms <= v.position_time_ms:
+            if msg.time_boot_ms <= v.position_boot_ms:
                 v.stale_samples += 1
                 return
             v.position = np.array([msg.x, msg.y, msg.z])
             v.velocity = np.array([msg.vx, msg.vy, msg.vz])
-            v.position_time_ms = int(msg.time_boot_ms)
+            v.position_boot_ms = int(msg.time_boot_ms)
+            v.position_arrival_ms = self._arrival_ms(rx.arrival_ns)
+        elif kind == "TIMESYNC":
+            self._timesync(v, msg, rx)
         elif kind == "COMMAND_ACK":
             v.acks[int(msg.command)] = (int(msg.result), rx.arrival_ns)
         elif kind == "PARAM_VALUE":
@@ -125,6 +152,33 @@ class VehicleLinks:
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             v.statustext.append(text)
             log.info("vehicle %d: %s", v.system_id, text)
+
+    def _arrival_ms(self, arrival_ns: int) -> int:
+        """The reference time of an arrival: a sample's time for a vehicle whose clock is not mapped
+        (the best there is for one that does not answer TIMESYNC)."""
+        now = self.reference.now_s(arrival_ns) if self.reference is not None else None
+        return int(round(now * 1e3)) if now is not None else -1
+
+    def _timesync(self, v: VehicleTelemetry, msg, rx) -> None:
+        if msg.tc1 != 0:  # the answer to one of our requests
+            if self.reference is not None and (now := self.reference.now_s(rx.arrival_ns)) is not None:
+                v.clock.on_reply(int(msg.tc1), int(msg.ts1), now)
+        else:  # the vehicle asks for our time (ArduPilot does, to measure its link): answer in ns
+            self.endpoint.send(mavlink.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1), rx.address)
+
+    def request_timesync(self, system_ids) -> None:
+        """One TIMESYNC request to each vehicle, stamped with the reference time now (see .clocks)."""
+        now = self.reference.now_s() if self.reference is not None else None
+        if now is None:
+            return
+        request = mavlink.MAVLink_timesync_message(0, int(round(now * 1e9)))
+        for vid in system_ids:
+            if self.vehicles[vid].address is not None:
+                self.endpoint.send(request, self.vehicles[vid].address)
+
+    def unsynced(self) -> list[int]:
+        """Vehicles whose clock has not been mapped yet (no TIMESYNC answer)."""
+        return [vid for vid, v in self.vehicles.items() if not v.clock.synced]
 
     # -- commands --------------------------------------------------------------------
 
@@ -211,16 +265,25 @@ class VehicleLinks:
 
     # -- setpoints -------------------------------------------------------------------
 
-    def send_attitude_targets(self, system_ids, time_boot_ms: int, attitude, body_rate, throttle) -> None:
-        """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1."""
+    def send_attitude_targets(self, system_ids, state_time_ms: int, attitude, body_rate, throttle) -> None:
+        """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1.
+
+        Each is stamped with the time of the state it was computed from (``state_time_ms``, reference
+        clock) on that vehicle's own clock: a plant in lockstep tells by it which state was answered.
+        """
         quaternions = rotation_to_quaternion(attitude)
         # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
         # the packing of the others' (each send also wakes the receiver, which takes a while here).
-        packets = [attitude_target(time_boot_ms, vid, quaternions[i], body_rate[i], throttle[i]).pack(self.endpoint.encoder)
+        packets = [attitude_target(self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i],
+                                   throttle[i]).pack(self.endpoint.encoder)
                    for i, vid in enumerate(system_ids)]
         for vid, data in zip(system_ids, packets):
             self.endpoint.send_raw(data, self.vehicles[vid].address)
         self.setpoints_sent += len(system_ids)
+
+    def _boot_ms(self, system_id: int, reference_ms: int) -> int:
+        clock = self.vehicles[system_id].clock
+        return clock.boot_ms(reference_ms) if clock.synced else reference_ms
 
     def close(self):
         self.endpoint.close()

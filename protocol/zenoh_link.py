@@ -230,6 +230,7 @@ class PlantStateSubscriber:
         self.payload: PayloadSample | None = None
         self.links: LinkSample | None = None
         self.payload_arrival_ns = 0  # when poll() decoded the newest payload sample (monotonic)
+        self.payload_stamp_s: float | None = None  # its Zenoh timestamp (s since 1970), if its publisher gave one
         self.links_arrival_ns = 0
         self.bad_samples = 0
         self.stale_samples = 0
@@ -240,17 +241,19 @@ class PlantStateSubscriber:
 
     def poll(self) -> bool:
         """Decode every sample waiting; True if a newer payload or link sample came."""
-        links = self._newest(self._links_sub, lambda data: decode_links(data, self._n), self.links)
+        links, _ = self._newest(self._links_sub, lambda data: decode_links(data, self._n), self.links)
         if links is not None:
             self.links, self.links_arrival_ns = links, time.monotonic_ns()
-        payload = self._newest(self._payload_sub, decode_payload, self.payload)
+        payload, stamp = self._newest(self._payload_sub, decode_payload, self.payload)
         if payload is not None:
             self.payload, self.payload_arrival_ns = payload, time.monotonic_ns()
+            self.payload_stamp_s = stamp.get_time().timestamp() if stamp is not None else None
         return links is not None or payload is not None
 
     def _newest(self, subscriber, decode, held):
-        """The newest valid sample waiting on ``subscriber`` that is newer than ``held``, else None."""
-        newest = None
+        """The newest valid sample waiting on ``subscriber`` that is newer than ``held`` and its Zenoh
+        timestamp, else (None, None)."""
+        newest, stamp = None, None
         while (sample := subscriber.try_recv()) is not None:
             try:
                 decoded = decode(bytes(sample.payload))
@@ -261,8 +264,8 @@ class PlantStateSubscriber:
             if current is not None and decoded.header.seq <= current.header.seq:
                 self.stale_samples += 1
                 continue
-            newest = decoded
-        return newest
+            newest, stamp = decoded, sample.timestamp
+        return newest, stamp
 
     def latest(self) -> tuple[PayloadSample | None, LinkSample | None]:
         """The newest samples decoded so far (by :meth:`poll`)."""

@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-prefix", default=zenoh_link.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
     p.add_argument("--impair", default=None,
                    help="link impairment in simulated time, e.g. delay=20ms,jitter=5ms,loss=10%% (see README)")
+    p.add_argument("--clock-seed", type=int, default=0,
+                   help="seed of the vehicles' own boot clock offsets and drifts (default 0)")
     p.add_argument("--stats-file", default=None, help="write counters and latency statistics here on exit (JSON)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -82,6 +84,7 @@ def main(argv=None) -> int:
         stats_file=args.stats_file,
         duration_s=args.duration,
         impair=args.impair,
+        clock_seed=args.clock_seed,
     )
     try:
         from protocol.impairment import parse

@@ -4,8 +4,10 @@ Vehicle i (1-based) is MAVLink system i, component 1, on its own UDP socket. It
 sends to the ground station's address (default 127.0.0.1:14550) and answers
 whoever talks to it on that socket. Payload and link states go out over Zenoh.
 
-Time. ``sim_time`` starts at 0 when the plant starts and is what every message
-carries (``time_boot_ms``, Zenoh ``sim_time_s``). The system is held at its
+Time. ``sim_time`` starts at 0 when the plant starts; the Zenoh samples carry it
+(``sim_time_s``). Each vehicle stamps its MAVLink with its own boot clock
+(:mod:`.clock`: an offset and a drift of its own), as real autopilots do, and
+answers TIMESYNC with it. The system is held at its
 initial state, as if on a stand, until every vehicle is armed, in GUIDED_NOGPS
 and receiving setpoints; then the flight begins (``flight_time`` counts from
 there). Real-time mode steps the physics at wall-clock pace (times a speed
@@ -40,9 +42,10 @@ from protocol.system import System, normalized_from_thrust, thrust_from_normaliz
 from protocol import impairment, zenoh_link
 
 from .autopilot import AttitudeSetpoint, attitude_moment
+from .clock import vehicle_clocks
 from .integrator import CompiledPlant
 from .vehicle import (
-    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
+    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
     VehicleAutopilot, default_intervals_us,
 )
 
@@ -80,6 +83,7 @@ class PlantConfig:
     stats_file: str | None = None
     duration_s: float | None = None                  # stop after this much simulated time (None: until signalled)
     impair: str | None = None                        # link impairment spec (protocol.impairment), in simulated time
+    clock_seed: int = 0                              # the vehicles' boot clock offsets and drifts (see .clock)
 
 
 @dataclass
@@ -111,9 +115,10 @@ class PlantServer:
         self.ground_down = (self.state.x0[2] + 0.2) if config.ground_down_m is None else config.ground_down_m
         hover = s.total_mass * s.gravity / n
         hover_throttle = normalized_from_thrust(s, np.full(n, hover))  # the failsafe's hover thrust
+        clocks = vehicle_clocks(n, config.clock_seed)
         self.vehicles = [
             VehicleAutopilot(i, int(s.vehicle_ids[i]), float(hover_throttle[i]), config.setpoint_timeout_s,
-                             default_intervals_us(config.telemetry_rate_hz))
+                             default_intervals_us(config.telemetry_rate_hz), clocks[i])
             for i in range(n)
         ]
         ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
@@ -156,6 +161,7 @@ class PlantServer:
         self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
         self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
         self._tick_ns: list = []  # wall time of each telemetry tick
+        self._epoch_s = time.time()  # UTC of sim_time 0, for SYSTEM_TIME
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -179,6 +185,7 @@ class PlantServer:
             started = time.monotonic()
             self.plant = CompiledPlant(self.system)  # the model, compiled; sitl_plant.integrator.step is its reference
             log.info("kernels ready in %.1f s", time.monotonic() - started)
+            self._session = session
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
             self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
             token = session.liveliness().declare_token(keys.alive)
@@ -226,7 +233,7 @@ class PlantServer:
                 return
             for rx in self.endpoints[i].decode(data, address, arrival_ns):
                 if rx.message.get_type() == "SET_ATTITUDE_TARGET":
-                    stamp = int(rx.message.time_boot_ms)
+                    stamp = self._state_tick_ms(i, int(rx.message.time_boot_ms))
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
                     self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
                 if self._uplinks is None:
@@ -276,8 +283,8 @@ class PlantServer:
         if state_tick_ms is not None and not any(entry[2] == "payload" for entry in self._outgoing):
             self._awaiting_tick = max(self._awaiting_tick or -1, state_tick_ms)
 
-    def _put(self, samples: tuple[bytes, bytes], tick_ms: int) -> None:
-        """This tick's (payload, links) Zenoh samples, through the Zenoh impairment.
+    def _put(self, samples: tuple, tick_ms: int) -> None:
+        """This tick's (payload, links, Zenoh timestamp) samples, through the Zenoh impairment.
 
         Both come from one source over one path, so they share one fate (delay, loss,
         duplication): the ground controller never holds half a tick.
@@ -291,10 +298,13 @@ class PlantServer:
             else:
                 heapq.heappush(self._outgoing, (release, next(self._order), "payload", tick_ms, item, None))
 
-    def _release_samples(self, samples: tuple[bytes, bytes], tick_ms: int) -> None:
-        payload, links = samples
-        self._pub_links.put(links)  # links first: when the payload sample arrives its tick is complete
-        self._pub_payload.put(payload)
+    def _release_samples(self, samples: tuple, tick_ms: int) -> None:
+        payload, links, stamp = samples
+        # Links first: when the payload sample arrives its tick is complete. Both carry the Zenoh
+        # timestamp (wall clock) of the tick's measurement, as a motion-capture system stamps its
+        # frames: a receiver can tell how old a sample is however long it was under way.
+        self._pub_links.put(links, timestamp=stamp)
+        self._pub_payload.put(payload, timestamp=stamp)
         self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
 
     def _flush(self) -> None:
@@ -310,8 +320,18 @@ class PlantServer:
             else:
                 self._release_samples(data, a)
 
+    def _state_tick_ms(self, i: int, stamp_ms: int) -> int:
+        """The telemetry tick (plant ms) whose state a setpoint stamped ``stamp_ms`` answers.
+
+        The ground station stamps each setpoint with the time of the state it was computed
+        from, on that vehicle's own clock (its mapping of our clock onto the vehicle's).
+        """
+        period_ms = 1000.0 / self.config.telemetry_rate_hz
+        sim_ms = self.vehicles[i].clock.sim_time(stamp_ms / 1e3) * 1e3
+        return int(round(round(sim_ms / period_ms) * period_ms))
+
     def _record_latency(self, vehicle, arrival_ns):
-        tick = vehicle.setpoint.time_boot_ms
+        tick = self._state_tick_ms(vehicle.index, vehicle.setpoint.time_boot_ms)
         sent = self._tick_sent_ns.get(tick)
         if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
             self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
@@ -473,13 +493,14 @@ class PlantServer:
         # back: the stamp marks when the state leaves the plant.
         quats = rotation_to_quaternion(st.R)
         addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
-        attitude = [(i, mavlink.MAVLink_attitude_quaternion_message(tick_ms, *quats[i], *st.Omega[i]).pack(
+        boot_ms = [v.clock.boot_ms(self.sim_time) for v in self.vehicles]
+        attitude = [(i, mavlink.MAVLink_attitude_quaternion_message(boot_ms[i], *quats[i], *st.Omega[i]).pack(
             self.endpoints[i].encoder), addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         for i, data, address in attitude:  # the ground controller's inputs first
             self._send(i, data, address, tick_ms)
-        self._put((payload_bytes, link_bytes), tick_ms)
+        self._put((payload_bytes, link_bytes, self._session.new_timestamp()), tick_ms)
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
@@ -491,13 +512,16 @@ class PlantServer:
             send = lambda m, i=i, a=address, enc=enc: self._send(i, m.pack(enc), a)
             v.check_timeout(self.sim_time, send)
             if self._due(i, LOCAL_POSITION_NED_ID):
-                send(mavlink.MAVLink_local_position_ned_message(tick_ms, *xi[i], *vi[i]))
+                send(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i]))
             if self._due(i, ATTITUDE_TARGET_ID) and v.setpoint is not None and v.armed:
                 sp = v.setpoint
-                send(mavlink.MAVLink_attitude_target_message(tick_ms, sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
+                send(mavlink.MAVLink_attitude_target_message(boot_ms[i], sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
                                                              *sp.body_rate, sp.throttle))
             if self._due(i, HEARTBEAT_ID):
                 send(v.heartbeat())
+            if self._due(i, SYSTEM_TIME_ID):
+                # The simulated world's UTC (a GPS would give it): the wall clock at our start plus sim time.
+                send(mavlink.MAVLink_system_time_message(int((self._epoch_s + self.sim_time) * 1e6), boot_ms[i]))
             if self._due(i, SYS_STATUS_ID):
                 send(mavlink.MAVLink_sys_status_message(0, 0, 0, int(min(1000, 1000 * self.stats.overruns / max(1, self.stats.ticks))),
                                                         16800, -1, -1, 0, 0, 0, 0, 0, 0))
@@ -548,7 +572,8 @@ class PlantServer:
             "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
             "vehicles": [
-                {"id": v.system_id, "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
+                {"id": v.system_id, "clock_offset_s": v.clock.offset_s, "clock_drift": v.clock.drift,
+                 "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
                  "setpoints_rejected": dict(v.rejected), "setpoint_timeouts": v.timeouts,
                  "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
                 for i, v in enumerate(self.vehicles)

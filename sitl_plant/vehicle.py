@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.geometry import E3, quaternion_to_rotation
+
+from .clock import BootClock
 from protocol.mavlink_link import (
     ALL_RATES, GUIDED_NOGPS, IGNORE_ATTITUDE, IGNORE_THROTTLE, QUATERNION_UNIT_TOLERANCE, mavlink, statustext,
 )
@@ -32,6 +34,7 @@ SYS_STATUS_ID = mavlink.MAVLINK_MSG_ID_SYS_STATUS
 ATTITUDE_QUATERNION_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 LOCAL_POSITION_NED_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 ATTITUDE_TARGET_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
+SYSTEM_TIME_ID = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 
 
 def default_intervals_us(telemetry_rate_hz: float) -> dict[int, int]:
@@ -42,6 +45,7 @@ def default_intervals_us(telemetry_rate_hz: float) -> dict[int, int]:
         ATTITUDE_QUATERNION_ID: telemetry,
         LOCAL_POSITION_NED_ID: telemetry,
         ATTITUDE_TARGET_ID: 100_000,  # the echo of the setpoint in use, 10 Hz
+        SYSTEM_TIME_ID: 1_000_000,
     }
 
 
@@ -63,6 +67,7 @@ class VehicleAutopilot:
     hover_throttle: float
     setpoint_timeout_s: float
     intervals_us: dict
+    clock: BootClock
     armed: bool = False
     custom_mode: int = 0
     setpoint: Setpoint | None = None
@@ -124,6 +129,11 @@ class VehicleAutopilot:
         elif kind == "COMMAND_LONG":
             send(mavlink.MAVLink_command_ack_message(msg.command, self._command(msg, now_s, send), 0, 0,
                                                      msg.get_srcSystem(), msg.get_srcComponent()))
+        elif kind == "TIMESYNC":
+            # A request (tc1 == 0) is answered at once with our clock in ns and the request's ts1,
+            # as ArduPilot's GCS_MAVLINK::handle_timesync and PX4's Timesync::handle_message do.
+            if msg.tc1 == 0:
+                send(mavlink.MAVLink_timesync_message(self.clock.boot_us(now_s) * 1000, msg.ts1))
         elif kind == "SET_MODE":
             self._set_mode(int(msg.custom_mode), send)
         elif kind == "PARAM_REQUEST_LIST":

@@ -73,18 +73,37 @@ def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
     assert dump.returncode == 0 and dump.stdout.count("SET_ATTITUDE_TARGET") > 1000
 
 
-def test_lockstep_runs_are_deterministic(tmp_path):
+def test_lockstep_runs_are_deterministic_whatever_the_vehicles_clocks(tmp_path):
+    """Two runs with the same vehicle clocks, and a third whose vehicles booted at other times and
+    run at other rates: the ground controller maps each clock onto the plant's, so all three fly alike."""
     runs = []
-    for k in range(2):
+    for k, seed in enumerate((0, 0, 5)):
         out = tmp_path / f"run{k}"
-        run_demo(DemoConfig(system=SYSTEM, duration_s=3.0, lockstep=True, out=out, plots=False, progress=False))
+        run_demo(DemoConfig(system=SYSTEM, duration_s=3.0, lockstep=True, out=out, plots=False, progress=False,
+                            plant_args=("--clock-seed", str(seed))))
         runs.append(np.load(out / "states.npz"))
-    a, b = runs
-    assert len(a["t"]) == len(b["t"])
-    np.testing.assert_array_equal(a["t"], b["t"])
-    for key in ("x0", "q", "R", "thrust"):
-        # Reproducible to round-off; not always bit for bit (numpy's summation order can vary).
-        np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12, err_msg=key)
+        if k == 2:
+            stamps = _attitude_stamps(out / "telemetry.tlog")
+    a, b, c = runs
+    for other in (b, c):
+        assert len(a["t"]) == len(other["t"])
+        np.testing.assert_array_equal(a["t"], other["t"])
+        for key in ("x0", "q", "R", "thrust"):
+            # Reproducible to round-off; not always bit for bit (numpy's summation order can vary).
+            np.testing.assert_allclose(a[key], other[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    # The clocks were real: each vehicle's first attitude stamp is its own, and none is the plant's time.
+    first = [stamps[v][0] for v in (1, 2, 3)]
+    assert len(set(first)) == 3 and min(first) > 20_000, first
+
+
+def _attitude_stamps(tlog) -> dict:
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog))
+    stamps = {}
+    while (msg := log.recv_match(type="ATTITUDE_QUATERNION")) is not None:
+        stamps.setdefault(msg.get_srcSystem(), []).append(msg.time_boot_ms)
+    return stamps
 
 
 def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -48,6 +49,7 @@ class FakeLinks:
     heard: bool = False
     vehicles: dict = field(default_factory=lambda: {v: FakeVehicle() for v in (1, 2, 3)})
     endpoint: FakeEndpoint = field(default_factory=FakeEndpoint)
+    reference: object = field(default_factory=lambda: SimpleNamespace(observe=lambda: None))
 
     def service(self) -> int:
         if self.heard:
@@ -57,6 +59,12 @@ class FakeLinks:
 
     def missing_heartbeats(self) -> list[int]:
         return [] if self.heard else list(self.vehicles)
+
+    def request_timesync(self, system_ids) -> None:
+        pass
+
+    def unsynced(self) -> list[int]:
+        return []  # clocks are not what these tests are about (tests/test_clocks.py)
 
 
 class FakeInputs:

@@ -1,0 +1,127 @@
+"""Every vehicle's clock mapped onto one reference clock, that of the payload and link samples.
+
+Autopilots stamp their telemetry with their own time since boot (ArduPilot
+``AP_HAL::millis()``, PX4 ``hrt_absolute_time()``); the payload and link samples
+carry the clock of whatever measures them (the plant, or a motion-capture system).
+These clocks are unrelated: no vehicle booted when the plant started, and each runs
+at its own rate. So nothing in the ground controller compares a vehicle's
+``time_boot_ms`` with a sample's time, or two vehicles' with each other: each
+vehicle's clock is mapped onto the reference clock here, and every age and every
+tick the ground controller reasons about is on that one clock.
+
+The mapping is MAVLink's TIMESYNC (common.xml; ArduPilot
+``GCS_MAVLINK::handle_timesync``, PX4 ``Timesync::handle_message``): the ground
+station sends ``tc1 = 0`` and ``ts1`` = the reference time it reckons now (ns); the
+vehicle answers at once with its own time in ``tc1`` and the same ``ts1``. With the
+reply in at reference time ``r``, the round trip is ``r - ts1`` and, the two legs
+taken as equal, the vehicle's clock is ahead of the reference by
+``tc1 - (ts1 + r) / 2``. Of the last few exchanges the one with the shortest round
+trip is believed (queueing only ever lengthens a leg).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from protocol import zenoh_link
+
+# Exchanges remembered per vehicle; of these the one with the shortest round trip is used. At one
+# exchange every 0.2 s this is the last second: long enough to ride out a few slow replies,
+# short enough that a crystal's drift (100 ppm at worst: 0.1 ms in a second) does not matter.
+SYNC_WINDOW = 5
+
+
+class ReferenceClock:
+    """The reference clock as the ground station reckons it now, from the payload samples.
+
+    The plant (or the motion capture) runs in real time, so now is the newest sample's time plus
+    how long ago it was measured. A sample that carries its Zenoh timestamp (the wall clock when it
+    was measured; the plant stamps them, as a motion-capture system stamps its frames) says that
+    exactly, on one host or on hosts whose clocks NTP keeps together. One without is taken to be
+    as old as its time in transit: of the last ``ARRIVAL_WINDOW`` samples the one that arrived
+    soonest after its time is believed (the same reason as TIMESYNC's shortest round trip).
+    In lockstep the plant holds its clock while it waits for our setpoints, so during a lockstep
+    flight the newest sample's time *is* now.
+    """
+
+    ARRIVAL_WINDOW = 200  # one second of samples at 200 Hz
+
+    def __init__(self, inputs, lockstep: bool):
+        self.inputs = inputs
+        self.lockstep = lockstep
+        self._behind = deque(maxlen=self.ARRIVAL_WINDOW)  # arrival (monotonic s) minus sample time (s)
+        self._seen = (None, -1)  # (phase, seq) of the last sample observed
+
+    def observe(self) -> None:
+        """Take note of the newest payload sample's arrival (call once per sample; cheap)."""
+        payload = self.inputs.payload
+        if payload is None or payload.header.seq == self._seen[1]:
+            return
+        if payload.header.phase != self._seen[0]:
+            self._behind.clear()  # a lockstep plant runs in real time only while held or after the flight
+        self._seen = (payload.header.phase, payload.header.seq)
+        self._behind.append(self.inputs.payload_arrival_ns / 1e9 - payload.header.sim_time)
+
+    def now_s(self, mono_ns: int | None = None) -> float | None:
+        """Reference time now (s), or at the monotonic instant ``mono_ns``; None before the first sample."""
+        self.observe()
+        payload = self.inputs.payload
+        if payload is None:
+            return None
+        if self.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
+            return payload.header.sim_time
+        now_ns = time.monotonic_ns()
+        mono_ns = now_ns if mono_ns is None else mono_ns
+        stamp = getattr(self.inputs, "payload_stamp_s", None)
+        if stamp is not None:
+            return payload.header.sim_time + (time.time() - (now_ns - mono_ns) / 1e9 - stamp)
+        return mono_ns / 1e9 - min(self._behind)
+
+
+@dataclass
+class VehicleClock:
+    """One vehicle's boot clock against the reference clock, from TIMESYNC exchanges."""
+
+    exchanges: deque = field(default_factory=lambda: deque(maxlen=SYNC_WINDOW))  # (round trip s, offset s)
+    replies: int = 0
+    offset_s: float = 0.0  # how far the vehicle's clock is ahead of the reference clock (s), once synced
+
+    def on_reply(self, tc1_ns: int, ts1_ns: int, reply_reference_s: float) -> None:
+        """A TIMESYNC answer to our request ``ts1_ns`` (reference ns), in at ``reply_reference_s``."""
+        sent_s = ts1_ns / 1e9
+        round_trip = reply_reference_s - sent_s
+        if not (math.isfinite(round_trip) and 0.0 <= round_trip < 5.0):
+            return  # not one of ours, or from before a restart of the reference clock
+        self.exchanges.append((round_trip, tc1_ns / 1e9 - (sent_s + reply_reference_s) / 2.0))
+        self.replies += 1
+        best = min(range(len(self.exchanges)), key=lambda k: (self.exchanges[k][0], -k))  # ties: the newest
+        self.offset_s = self.exchanges[best][1]
+
+    @property
+    def synced(self) -> bool:
+        return bool(self.exchanges)
+
+    @property
+    def round_trip_s(self) -> float | None:
+        """The shortest round trip of the recent exchanges (s), as a link latency figure."""
+        return min(rt for rt, _ in self.exchanges) if self.exchanges else None
+
+    def summary(self) -> dict:
+        """Offset (s), shortest recent round trip (s) and the number of answers, for the run's report."""
+        return {"offset_s": self.offset_s if self.synced else None, "round_trip_s": self.round_trip_s,
+                "timesync_replies": self.replies}
+
+    def reference_ms(self, boot_ms: int) -> int:
+        """The reference time (whole ms) of a sample stamped ``boot_ms`` on the vehicle's clock.
+
+        ``time_boot_ms`` is truncated to the millisecond, so the sample was taken in
+        ``[boot_ms, boot_ms + 1)``: its middle is mapped.
+        """
+        return int(round(boot_ms + 0.5 - 1e3 * self.offset_s))
+
+    def boot_ms(self, reference_ms: float) -> int:
+        """The vehicle's clock (whole ms) at reference time ``reference_ms``."""
+        return int(round(reference_ms + 1e3 * self.offset_s))

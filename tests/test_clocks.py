@@ -1,0 +1,103 @@
+"""Clocks: each emulated vehicle has its own, and the ground controller maps each onto the reference clock."""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gcs.clocks import ReferenceClock, VehicleClock
+from protocol import zenoh_link
+from sitl_plant.clock import BootClock, vehicle_clocks
+
+
+def test_vehicle_clocks_are_each_their_own():
+    clocks = vehicle_clocks(3, seed=0)
+    assert len({c.offset_s for c in clocks}) == 3 and len({c.drift for c in clocks}) == 3
+    for c in clocks:
+        assert 20.0 <= c.offset_s <= 600.0 and abs(c.drift) <= 100e-6
+    assert vehicle_clocks(3, seed=0) == clocks  # reproducible
+    assert vehicle_clocks(3, seed=1) != clocks
+
+
+def test_boot_clock_runs_at_its_own_rate_and_maps_back():
+    clock = BootClock(offset_s=100.0, drift=50e-6)
+    assert clock.boot_s(0.0) == 100.0
+    assert clock.boot_s(1000.0) == pytest.approx(1100.05)  # 50 ppm fast: 50 ms in 1000 s
+    assert clock.boot_ms(10.0) == 110000  # truncated, as an autopilot's millis() is
+    assert clock.sim_time(clock.boot_s(12.345)) == pytest.approx(12.345, abs=1e-12)
+
+
+def _exchange(clock: VehicleClock, vehicle: BootClock, sent_at: float, up_s: float, down_s: float) -> None:
+    """One TIMESYNC round trip: request at reference time ``sent_at``, answered after ``up_s``,
+    the answer in ``down_s`` later."""
+    tc1_ns = vehicle.boot_us(sent_at + up_s) * 1000
+    clock.on_reply(tc1_ns, int(round(sent_at * 1e9)), sent_at + up_s + down_s)
+
+
+def test_a_symmetric_exchange_gives_the_offset():
+    vehicle = BootClock(offset_s=123.456789, drift=0.0)
+    clock = VehicleClock()
+    assert not clock.synced
+    _exchange(clock, vehicle, sent_at=10.0, up_s=0.02, down_s=0.02)
+    assert clock.offset_s == pytest.approx(123.456789, abs=2e-6)
+    assert clock.round_trip_s == pytest.approx(0.04)
+    # A sample taken at reference time 10.5 s is stamped in whole ms on the vehicle's clock.
+    assert clock.reference_ms(vehicle.boot_ms(10.5)) == 10500
+    assert vehicle.sim_time(clock.boot_ms(10500) / 1e3) == pytest.approx(10.5, abs=1e-3)
+
+
+def test_the_shortest_round_trip_is_believed():
+    vehicle = BootClock(offset_s=50.0, drift=0.0)
+    clock = VehicleClock()
+    _exchange(clock, vehicle, 1.0, up_s=0.001, down_s=0.001)   # fast, symmetric: right
+    _exchange(clock, vehicle, 1.2, up_s=0.001, down_s=0.300)   # reply queued 0.3 s: half of it wrong
+    _exchange(clock, vehicle, 1.4, up_s=0.200, down_s=0.001)
+    assert clock.offset_s == pytest.approx(50.0, abs=2e-6)
+    assert clock.round_trip_s == pytest.approx(0.002)
+
+
+def test_replies_not_to_our_requests_are_ignored():
+    clock = VehicleClock()
+    clock.on_reply(10**12, int(20e9), 10.0)  # "sent" after it came back
+    clock.on_reply(10**12, int(1e9), 10.0)   # a 9 s round trip: from before a restart
+    assert not clock.synced
+
+
+def _payload(sim_time: float, phase: int, seq: int = 1):
+    header = zenoh_link.Header(seq=seq, sim_time=sim_time, flight_time=0.0, phase=phase)
+    return SimpleNamespace(header=header)
+
+
+def test_the_reference_clock_runs_in_real_time_and_holds_in_a_lockstep_flight():
+    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0)
+    real_time, lockstep = ReferenceClock(inputs, lockstep=False), ReferenceClock(inputs, lockstep=True)
+    assert real_time.now_s() is None
+    inputs.payload, inputs.payload_arrival_ns = _payload(7.0, zenoh_link.PHASE_FLYING), 1_000_000_000
+    assert real_time.now_s(1_250_000_000) == pytest.approx(7.25)
+    assert lockstep.now_s(1_250_000_000) == 7.0  # the plant waits for us
+    inputs.payload = _payload(7.0, zenoh_link.PHASE_HELD, seq=2)  # on the stand a lockstep plant runs in real time
+    assert lockstep.now_s(1_250_000_000) == pytest.approx(7.25)
+
+
+def test_the_reference_clock_believes_the_sample_that_came_soonest():
+    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0)
+    clock = ReferenceClock(inputs, lockstep=False)
+    # Samples 5 ms apart, each looked at 0.2 ms after it was sent, but one only after 3 ms.
+    for seq, late_s in enumerate([0.0002, 0.0002, 0.003, 0.0002]):
+        inputs.payload = _payload(10.0 + 0.005 * seq, zenoh_link.PHASE_FLYING, seq=seq)
+        inputs.payload_arrival_ns = int((100.0 + 0.005 * seq + late_s) * 1e9)
+        clock.observe()
+    # The newest sample (time 10.015) was looked at late: now, at its arrival, is 10.0152, not 10.015.
+    assert clock.now_s(int((100.015 + 0.003) * 1e9)) == pytest.approx(10.0178, abs=1e-9)
+
+
+def test_a_stamped_sample_says_how_old_it_is_however_late_it_arrived():
+    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0, payload_stamp_s=None)
+    clock = ReferenceClock(inputs, lockstep=False)
+    inputs.payload = _payload(10.0, zenoh_link.PHASE_FLYING)
+    inputs.payload_arrival_ns = time.monotonic_ns()  # decoded just now, but measured 30 ms ago
+    inputs.payload_stamp_s = time.time() - 0.030
+    assert clock.now_s() == pytest.approx(10.030, abs=2e-3)
