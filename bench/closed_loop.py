@@ -17,7 +17,7 @@ from gcs.metrics import FlightLog
 from protocol.geometry import cross, project_tangent, so3_exp
 from protocol.state import SystemState
 from protocol.system import System, normalized_from_thrust
-from sitl_plant.autopilot import AttitudeSetpoint, applied_thrust, attitude_moment
+from sitl_plant.autopilots.ideal_law import AttitudeSetpoint, applied_thrust, attitude_moment
 from sitl_plant.integrator import CompiledPlant
 
 

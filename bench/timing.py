@@ -19,7 +19,7 @@ from bench.naive_controller import PerVehicleController
 from bench.systems import ring_system
 from gcs.control import Controller
 from gcs.trajectory import figure_eight
-from sitl_plant.autopilot import AttitudeSetpoint, attitude_moment
+from sitl_plant.autopilots.ideal_law import AttitudeSetpoint, attitude_moment
 from sitl_plant.integrator import CompiledPlant, step
 
 SIZES = (3, 6, 12, 24, 48)

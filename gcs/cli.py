@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="link impairment, e.g. delay=20ms,jitter=5ms,loss=10%% (README: Link impairment)")
     demo.add_argument("--initial-position", type=float, nargs=3, default=None, metavar=("N", "E", "D"),
                       help="payload start, m NED (default the paper's 1 4.8 0)")
+    demo.add_argument("--autopilot", default=None,
+                      help="the plant's autopilot profile(s): ideal, ardupilot or px4, or one per vehicle "
+                           "(default: the system description's)")
     sweep = sub.add_parser("sweep", help="robustness map: the figure-eight over a grid of delay and loss")
     sweep.add_argument("--system", default="lee2014")
     sweep.add_argument("--delays", default="0,20,40,60,80,100", help="one-way delays, ms (default %(default)s)")
@@ -195,6 +198,7 @@ def _demo(args, system) -> int:
                                   lockstep=args.lockstep, out=out, plots=not args.no_plots,
                                   feedforward=args.feedforward, progress=not args.quiet, impair=args.impair,
                                   initial_position=args.initial_position,
+                                  plant_args=("--autopilot", args.autopilot) if args.autopilot else (),
                                   compensate_s=None if args.compensate is None else args.compensate / 1e3))
     print(format_summary(summary))
     print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', figures' if not args.no_plots else ''})")

@@ -63,6 +63,7 @@ class VehicleTelemetry:
     acks: dict = field(default_factory=dict)  # command id -> (result, arrival ns)
     params: dict = field(default_factory=dict)
     statustext: list = field(default_factory=list)
+    statustext_id: int = 0  # id of the last STATUSTEXT, whose chunks are joined
     stale_samples: int = 0  # telemetry older than what we had, dropped
 
     # Sample times on the reference clock, mapped when asked (the mapping improves as exchanges come).
@@ -150,7 +151,11 @@ class VehicleLinks:
             v.params[msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id] = msg.param_value
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            v.statustext.append(text)
+            if getattr(msg, "id", 0) and msg.chunk_seq > 0 and v.statustext and v.statustext_id == msg.id:
+                v.statustext[-1] += text  # the next chunk of a long text (MAVLink 2 STATUSTEXT id / chunk_seq)
+            else:
+                v.statustext.append(text)
+            v.statustext_id = getattr(msg, "id", 0)
             log.info("vehicle %d: %s", v.system_id, text)
 
     def _arrival_ms(self, arrival_ns: int) -> int:

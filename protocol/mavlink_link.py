@@ -216,6 +216,19 @@ def statustext(severity: int, text: str):
     return mavlink.MAVLink_statustext_message(severity, text.encode()[:50])
 
 
+STATUSTEXT_CHUNK = 50
+
+
+def statustext_chunks(severity: int, text: str, message_id: int) -> list:
+    """A text longer than one STATUSTEXT as MAVLink 2 sends it: chunks of 50 bytes with the same ``id``
+    (non-zero) and ``chunk_seq`` 0, 1, ... (common.xml STATUSTEXT; PX4 ``streams/STATUSTEXT.hpp``)."""
+    data = text.encode()
+    if len(data) <= STATUSTEXT_CHUNK:
+        return [statustext(severity, text)]
+    return [mavlink.MAVLink_statustext_message(severity, data[k:k + STATUSTEXT_CHUNK], message_id, seq)
+            for seq, k in enumerate(range(0, len(data), STATUSTEXT_CHUNK))]
+
+
 def attitude_from_message(msg) -> tuple[np.ndarray, np.ndarray]:
     """(R (3,3), body rates (3,)) of an ATTITUDE_QUATERNION message."""
     q = np.array([msg.q1, msg.q2, msg.q3, msg.q4])

@@ -7,9 +7,12 @@ A description is one TOML file (see ``protocol/systems/lee2014.toml``)::
     [payload]            mass_kg, and inertia_kgm2 (3 or 3x3) or box_m (dimensions)
     [controller]         k_x0, k_v0, k_R0, k_Omega0, k_q, k_omega   (ground controller)
     [autopilot]          k_R, k_Omega, epsilon                      (vehicle attitude loop)
-    [vehicle_defaults]   any vehicle key, applied to every [[vehicle]]
+    [vehicle_defaults]   any vehicle key, applied to every [[vehicle]] (tables merged key by key)
     [[vehicle]]          id, attach_m, link_length_m, mass_kg, inertia_kgm2,
-                         max_thrust_n, max_moment_nm, thrust_expo, yaw_reference
+                         max_thrust_n, max_moment_nm, thrust_expo, yaw_reference,
+                         autopilot ("ideal" | "ardupilot" | "px4"),
+                         [airframe] (rotors, protocol.airframe.Airframe: for ardupilot and px4),
+                         [ardupilot], [px4] (that autopilot's parameters, by their real names)
 
 Arrays are stacked with vehicles on the leading axis. All units SI; frames as in
 README.md (world NED, body FRD, ``attach_m`` in the payload body frame).
@@ -25,10 +28,15 @@ from typing import Any
 
 import numpy as np
 
+from .airframe import AIRFRAME_KEYS, Airframe
 from .errors import SystemConfigError
 from .geometry import hat
 
 MIN_VEHICLES = 3
+# The autopilot personalities a vehicle can have (sitl_plant/autopilots: one each); "ideal" is the
+# paper's attitude law, the others behave as ArduCopter and PX4 do (README: Autopilot profiles).
+AUTOPILOTS = ("ideal", "ardupilot", "px4")
+MOTOR_DRIVEN = ("ardupilot", "px4")  # profiles whose vehicles need an [airframe]
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,6 +101,10 @@ class System:
     yaw_reference : (n, 3), unit vectors b1_i in NED that each vehicle's nose is steered towards
     vehicle_ids : (n,), MAVLink system ids
     gravity : float, m/s², along +e3 (down)
+    autopilots : (n,) str, each vehicle's autopilot profile (a name of AUTOPILOTS)
+    airframes : (n,) Airframe or None, each vehicle's rotors
+    autopilot_parameters : (n,) dict, per vehicle {"ardupilot": {name: value}, "px4": {...}}, the
+        parameters each autopilot runs with beyond its defaults
     """
 
     name: str
@@ -110,6 +122,9 @@ class System:
     vehicle_ids: np.ndarray
     controller_gains: ControllerGains
     attitude_gains: AttitudeGains
+    autopilots: tuple = ()
+    airframes: tuple = ()
+    autopilot_parameters: tuple = ()
     allocation: np.ndarray = field(init=False, repr=False)  # the paper's P, (6, 3n)
     vehicle_inertia_inv: np.ndarray = field(init=False, repr=False)  # (n, 3, 3)
     attach_hat: np.ndarray = field(init=False, repr=False)  # hat(rho_i), (n, 3, 3)
@@ -148,6 +163,19 @@ class System:
                 raise SystemConfigError(f"{label}.yaw_reference", "must be a unit vector")
             if self.vehicle_ids[i] < 1 or self.vehicle_ids[i] > 255:
                 raise SystemConfigError(f"{label}.id", "MAVLink system ids are 1..255")
+        if not self.autopilots:
+            object.__setattr__(self, "autopilots", ("ideal",) * n)
+        if not self.airframes:
+            object.__setattr__(self, "airframes", (None,) * n)
+        if not self.autopilot_parameters:
+            object.__setattr__(self, "autopilot_parameters", tuple({} for _ in range(n)))
+        for name in ("autopilots", "airframes", "autopilot_parameters"):
+            if len(getattr(self, name)) != n:
+                raise SystemConfigError(name, f"{len(getattr(self, name))} entries for {n} vehicles")
+        for i in range(n):
+            label = f"vehicle[{i}] (id {self.vehicle_ids[i]})"
+            if self.autopilots[i] not in AUTOPILOTS:
+                raise SystemConfigError(f"{label}.autopilot", f"{self.autopilots[i]!r} is not one of {AUTOPILOTS}")
         ids, counts = np.unique(self.vehicle_ids, return_counts=True)
         if np.any(counts > 1):
             raise SystemConfigError("vehicle.id", f"duplicate vehicle id(s) {ids[counts > 1].tolist()}")
@@ -182,11 +210,39 @@ class System:
         """The same system with the vehicles at ``indices`` removed (validated again)."""
         keep = np.setdiff1d(np.arange(self.n), np.atleast_1d(indices))
         kw = {name: getattr(self, name)[keep].copy() for name in _VEHICLE_FIELDS}
+        per_vehicle = {name: tuple(getattr(self, name)[i] for i in keep)
+                       for name in ("autopilots", "airframes", "autopilot_parameters")}
         return System(
             name=f"{self.name}-minus-{list(np.atleast_1d(indices))}", gravity=self.gravity,
             payload_mass=self.payload_mass, payload_inertia=self.payload_inertia.copy(),
-            controller_gains=self.controller_gains, attitude_gains=self.attitude_gains, **kw,
+            controller_gains=self.controller_gains, attitude_gains=self.attitude_gains, **kw, **per_vehicle,
         )
+
+    def with_autopilots(self, profiles) -> "System":
+        """The same system with each vehicle's autopilot profile replaced (one name for all, or n)."""
+        profiles = (profiles,) * self.n if isinstance(profiles, str) else tuple(profiles)
+        kw = {name: getattr(self, name).copy() for name in _VEHICLE_FIELDS}
+        return System(
+            name=self.name, gravity=self.gravity, payload_mass=self.payload_mass,
+            payload_inertia=self.payload_inertia.copy(), controller_gains=self.controller_gains,
+            attitude_gains=self.attitude_gains, autopilots=profiles, airframes=self.airframes,
+            autopilot_parameters=self.autopilot_parameters, **kw,
+        )
+
+    def require_airframes(self) -> None:
+        """Every vehicle flown by a profile that drives rotors has an airframe whose rotors give its
+        max_thrust_n (else SystemConfigError)."""
+        for i, profile in enumerate(self.autopilots):
+            if profile not in MOTOR_DRIVEN:
+                continue
+            label = f"vehicle[{i}] (id {self.vehicle_ids[i]})"
+            frame = self.airframes[i]
+            if frame is None:
+                raise SystemConfigError(f"{label}.airframe",
+                                        f"the {profile} profile drives rotors: give the vehicle an [airframe] table")
+            if abs(frame.max_thrust_n - self.max_thrust[i]) > 1e-9 * self.max_thrust[i]:
+                raise SystemConfigError(f"{label}.max_thrust_n",
+                                        f"{self.max_thrust[i]} N, but its airframe's rotors give {frame.max_thrust_n} N")
 
 
 _VEHICLE_FIELDS = (
@@ -306,8 +362,9 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
         vehicles = doc.get("vehicle", [])
         if not isinstance(vehicles, list) or not vehicles:
             raise SystemConfigError("vehicle", "no [[vehicle]] entries", source)
-        rows = [{**defaults, **v} for v in vehicles]
+        rows = [_merged(defaults, v) for v in vehicles]
         cols: dict[str, list] = {k: [] for k in _VEHICLE_FIELDS}
+        autopilots, airframes, parameters = [], [], []
         for i, v in enumerate(rows):
             where = f"vehicle[{i}]"
             cols["vehicle_ids"].append(int(_number(v, "id", where, source)))
@@ -315,11 +372,19 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             cols["link_length"].append(_number(v, "link_length_m", where, source))
             cols["vehicle_mass"].append(_number(v, "mass_kg", where, source))
             cols["vehicle_inertia"].append(_inertia(_get(v, "inertia_kgm2", where, source), f"{where}.inertia_kgm2", source))
-            cols["max_thrust"].append(_number(v, "max_thrust_n", where, source))
+            # without max_thrust_n, a vehicle with an airframe has its rotors' thrust
+            cols["max_thrust"].append(_number(v, "max_thrust_n", where, source)
+                                      if "max_thrust_n" in v or "airframe" not in v else float("nan"))
             cols["max_moment"].append(_vector(_get(v, "max_moment_nm", where, source), 3, f"{where}.max_moment_nm", source))
             cols["thrust_expo"].append(float(v.get("thrust_expo", 0.0)))
             yaw = _vector(v.get("yaw_reference", [1.0, 0.0, 0.0]), 3, f"{where}.yaw_reference", source)
             cols["yaw_reference"].append(yaw)
+            autopilots.append(str(v.get("autopilot", "ideal")))
+            airframes.append(_airframe(v["airframe"], f"{where}.airframe", source) if "airframe" in v else None)
+            parameters.append({profile: _parameters(v.get(profile, {}), f"{where}.{profile}", source)
+                               for profile in MOTOR_DRIVEN})
+            if "max_thrust_n" not in v and airframes[-1] is not None:
+                cols["max_thrust"][-1] = airframes[-1].max_thrust_n
         arrays = {k: np.array(vals, dtype=int if k == "vehicle_ids" else float) for k, vals in cols.items()}
         return System(
             name=str(doc.get("name", source or "unnamed")),
@@ -328,12 +393,44 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             payload_inertia=payload_inertia,
             controller_gains=controller_gains,
             attitude_gains=attitude_gains,
+            autopilots=tuple(autopilots),
+            airframes=tuple(airframes),
+            autopilot_parameters=tuple(parameters),
             **arrays,
         )
     except SystemConfigError as exc:
         if source and not exc.source:
             raise SystemConfigError(exc.field, exc.problem, source) from None
         raise
+
+
+def _merged(defaults: dict, vehicle: dict) -> dict:
+    """A vehicle's entries over the defaults; tables (airframe, parameters) are merged key by key."""
+    out = dict(defaults)
+    for key, value in vehicle.items():
+        out[key] = {**out[key], **value} if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def _airframe(table, where, source) -> Airframe:
+    if not isinstance(table, dict):
+        raise SystemConfigError(where, "must be a table", source)
+    unknown = set(table) - set(AIRFRAME_KEYS)
+    if unknown:
+        raise SystemConfigError(where, f"unknown key(s) {sorted(unknown)}; known: {list(AIRFRAME_KEYS)}", source)
+    if "frame" not in table or "arm_length_m" not in table or "rotor_max_thrust_n" not in table:
+        raise SystemConfigError(where, "needs frame, arm_length_m and rotor_max_thrust_n", source)
+    values = {key: (str(value) if key == "frame" else _number(table, key, where, source)) for key, value in table.items()}
+    try:
+        return Airframe(**values)
+    except SystemConfigError as exc:
+        raise SystemConfigError(f"{where}.{exc.field.split('.')[-1]}", exc.problem, source) from None
+
+
+def _parameters(table, where, source) -> dict:
+    if not isinstance(table, dict):
+        raise SystemConfigError(where, "must be a table of parameter = value", source)
+    return {str(name): _number(table, name, where, source) for name in table}
 
 
 def _table(doc, key, source):

@@ -23,6 +23,8 @@ def _address(text: str) -> tuple[str, int]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sitl-plant", description=__doc__)
     p.add_argument("--system", default="lee2014", help="packaged system name or TOML path (default lee2014)")
+    p.add_argument("--autopilot", default=None,
+                   help="ideal, ardupilot or px4, or one per vehicle comma-separated (default: the system description's)")
     p.add_argument("--gcs", default=f"127.0.0.1:{DEFAULT_GCS_PORT}", type=_address,
                    help="where vehicles send telemetry until a ground station talks to them (default %(default)s)")
     p.add_argument("--vehicle-ports", default=None,
@@ -58,6 +60,17 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
+    if args.autopilot:
+        profiles = args.autopilot.split(",")
+        if len(profiles) not in (1, system.n):
+            print(f"sitl-plant: --autopilot lists {len(profiles)} profiles for {system.n} vehicles", file=sys.stderr)
+            return 2
+        try:
+            system = system.with_autopilots(profiles[0] if len(profiles) == 1 else profiles)
+            system.require_airframes()
+        except ValueError as exc:
+            print(f"sitl-plant: --autopilot: {exc}", file=sys.stderr)
+            return 2
     ports = None
     if args.vehicle_ports:
         ports = tuple(int(p) for p in args.vehicle_ports.split(","))

@@ -103,6 +103,20 @@ class CompiledPlant:
                            c(system.vehicle_inertia_inv, dtype=float))
         rest = resting_state(system.n, x0=(0.0, 0.0, -1.0))
         self.step(rest, np.zeros(system.n), np.zeros((system.n, 3)), 1e-3)
+        self.vehicle_kinematics(rest)
+
+    @staticmethod
+    def state_arrays(state: SystemState) -> tuple:
+        """The state's fields as contiguous float64 arrays, in SystemState's order."""
+        c = np.ascontiguousarray
+        return (c(state.x0, dtype=float), c(state.v0, dtype=float), c(state.R0, dtype=float),
+                c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
+                c(state.R, dtype=float), c(state.Omega, dtype=float))
+
+    def vehicle_kinematics(self, state: SystemState) -> tuple[np.ndarray, np.ndarray]:
+        """Every vehicle's position and velocity (n, 3), m and m/s NED."""
+        x0, v0, R0, W0, q, omega, _, _ = self.state_arrays(state)
+        return plant_kernel.vehicle_kinematics(x0, v0, R0, W0, q, omega, self._constants[3], self._constants[5])
 
     @staticmethod
     def _arrays(state: SystemState, thrust, moment):

@@ -283,3 +283,23 @@ def step(x0, v0, R0, W0, q, omega, R, Om, thrust, moment, dt, m0, g, J0, attach,
               and np.all(np.isfinite(end[3])) and np.all(np.isfinite(end[4])) and np.all(np.isfinite(end[5]))
               and np.all(np.isfinite(end[6])) and np.all(np.isfinite(end[7])))
     return end, finite
+
+
+@njit(cache=True)
+def vehicle_kinematics(x0, v0, R0, W0, q, omega, attach, l):
+    """Each vehicle's position ``x0 + R0 rho_i - l_i q_i`` and velocity
+    ``v0 + R0 (W0 x rho_i) - l_i (omega_i x q_i)``, (n, 3) each, NED (as :mod:`protocol.state`)."""
+    n = q.shape[0]
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    w_rho = np.empty(3)
+    w_q = np.empty(3)
+    for i in range(n):
+        _cross(W0, attach[i], w_rho)
+        _cross(omega[i], q[i], w_q)
+        for a in range(3):
+            r = R0[a, 0] * attach[i, 0] + R0[a, 1] * attach[i, 1] + R0[a, 2] * attach[i, 2]
+            rv = R0[a, 0] * w_rho[0] + R0[a, 1] * w_rho[1] + R0[a, 2] * w_rho[2]
+            pos[i, a] = x0[a] + r - l[i] * q[i, a]
+            vel[i, a] = v0[a] + rv - l[i] * w_q[a]
+    return pos, vel

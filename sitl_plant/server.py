@@ -38,16 +38,15 @@ import numpy as np
 from protocol.geometry import rotation_to_quaternion
 from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
 from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
-from protocol.system import System, normalized_from_thrust, thrust_from_normalized
+from protocol.system import System
 from protocol import impairment, zenoh_link
 
-from .autopilot import AttitudeSetpoint, attitude_moment
+from .autopilots import make_fleets
+from .autopilots.base import (
+    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
+)
 from .clock import vehicle_clocks
 from .integrator import CompiledPlant
-from .vehicle import (
-    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
-    VehicleAutopilot, default_intervals_us,
-)
 
 log = logging.getLogger("sitl_plant")
 
@@ -113,14 +112,12 @@ class PlantServer:
         self.state.check_manifold()
         self.stand_position = self.state.x0.copy()
         self.ground_down = (self.state.x0[2] + 0.2) if config.ground_down_m is None else config.ground_down_m
-        hover = s.total_mass * s.gravity / n
-        hover_throttle = normalized_from_thrust(s, np.full(n, hover))  # the failsafe's hover thrust
-        clocks = vehicle_clocks(n, config.clock_seed)
-        self.vehicles = [
-            VehicleAutopilot(i, int(s.vehicle_ids[i]), float(hover_throttle[i]), config.setpoint_timeout_s,
-                             default_intervals_us(config.telemetry_rate_hz), clocks[i])
-            for i in range(n)
-        ]
+        # Each vehicle's autopilot (its profile: ideal, ardupilot or px4), and per profile a fleet
+        # whose compiled kernel runs their inner loops every physics step.
+        self.fleets, self.vehicles = make_fleets(s, vehicle_clocks(n, config.clock_seed), config.telemetry_rate_hz,
+                                                 config.setpoint_timeout_s)
+        self._thrust = np.zeros(n)
+        self._moment = np.zeros((n, 3))
         ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
         self.endpoints = [UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]), AUTOPILOT_COMPONENT_ID)
                           for i in range(n)]
@@ -184,6 +181,9 @@ class PlantServer:
             starting = session.liveliness().declare_token(keys.starting)
             started = time.monotonic()
             self.plant = CompiledPlant(self.system)  # the model, compiled; sitl_plant.integrator.step is its reference
+            position, velocity = self.plant.vehicle_kinematics(self.state)
+            for fleet in self.fleets:
+                fleet.warm_up(self.plant.state_arrays(self.state), position, velocity, self.dt)
             log.info("kernels ready in %.1f s", time.monotonic() - started)
             self._session = session
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
@@ -249,9 +249,8 @@ class PlantServer:
     def _handle(self, i, rx):
         vehicle = self.vehicles[i]
         msg = rx.message
-        target = getattr(msg, "target_system", None)
-        if target not in (None, 0, vehicle.system_id):
-            return  # addressed to another vehicle
+        if not vehicle.addressed_to_us(msg):
+            return  # for another vehicle or component: each autopilot has its own rules
         vehicle.gcs_address = rx.address
         before = vehicle.accepted
         vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, m.pack(self.endpoints[i].encoder), a))
@@ -415,12 +414,23 @@ class PlantServer:
             link.restart_random_stream()
 
     def _physics_step(self):
-        s = self.system
-        vehicles = self.vehicles
+        """Every vehicle's inner loop, then (flying) the coupled model, one physics step.
+
+        While the system is held on its stand the state is frozen, but the autopilots run (arming
+        delays, spool-up), and the stand lets go on a telemetry tick once every vehicle is ready.
+        """
+        state = self.state
+        arrays = self.plant.state_arrays(state)
+        if any(f.needs_kinematics for f in self.fleets):
+            position, velocity = self.plant.vehicle_kinematics(state)
+        else:
+            position = velocity = None
+        for fleet in self.fleets:
+            fleet.forces(arrays, position, velocity, self.dt, self._thrust, self._moment)
         if self.phase == zenoh_link.PHASE_HELD:
             # Start on a telemetry tick, so that ticks fall on whole control periods of flight time.
             at_tick = self._step_index % self.steps_per_tick == 0
-            if at_tick and all(v.receiving_setpoints for v in vehicles):
+            if at_tick and all(v.ready_to_fly for v in self.vehicles):
                 self.phase = zenoh_link.PHASE_FLYING
                 self.flight_start = self.sim_time
                 self._flight_start_step = self._step_index
@@ -429,16 +439,9 @@ class PlantServer:
             return
         if self.phase != zenoh_link.PHASE_FLYING:
             return
-        state = self.state
-        parts = [v.setpoint_in_force(state.R[i]) for i, v in enumerate(vehicles)]
-        setpoint = AttitudeSetpoint(np.array([p[0] for p in parts]), np.array([p[1] for p in parts]),
-                                    np.array([p[2] for p in parts]))
-        armed = np.array([v.armed for v in vehicles])
-        thrust = np.where(armed, thrust_from_normalized(s, setpoint.throttle), 0.0)
-        moment = np.where(armed[:, None], attitude_moment(s, state, setpoint), 0.0)
-        self.state = self.plant.step(state, thrust, moment, self.dt)
-        self._applied = (thrust, moment)
-        self._check_end(armed)
+        self.state = self.plant.step(state, self._thrust, self._moment, self.dt)
+        self._applied = (self._thrust.copy(), self._moment.copy())
+        self._check_end(np.array([v.armed for v in self.vehicles]))
 
     def _update_tensions(self):
         """Link tensions of the current state under the inputs in force (once per telemetry tick)."""
@@ -510,13 +513,11 @@ class PlantServer:
         for i, v in enumerate(self.vehicles):
             address, enc = addresses[i], self.endpoints[i].encoder
             send = lambda m, i=i, a=address, enc=enc: self._send(i, m.pack(enc), a)
-            v.check_timeout(self.sim_time, send)
+            v.update(self.sim_time, send)
             if self._due(i, LOCAL_POSITION_NED_ID):
                 send(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i]))
-            if self._due(i, ATTITUDE_TARGET_ID) and v.setpoint is not None and v.armed:
-                sp = v.setpoint
-                send(mavlink.MAVLink_attitude_target_message(boot_ms[i], sp.type_mask, list(rotation_to_quaternion(sp.attitude)),
-                                                             *sp.body_rate, sp.throttle))
+            if self._due(i, ATTITUDE_TARGET_ID) and (target := v.attitude_target(boot_ms[i])) is not None:
+                send(target)
             if self._due(i, HEARTBEAT_ID):
                 send(v.heartbeat())
             if self._due(i, SYSTEM_TIME_ID):
@@ -571,13 +572,8 @@ class PlantServer:
             "physics_step_ms": _percentiles(self._step_ns, 1e-6),
             "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
-            "vehicles": [
-                {"id": v.system_id, "clock_offset_s": v.clock.offset_s, "clock_drift": v.clock.drift,
-                 "armed": v.armed, "mode": v.custom_mode, "setpoints_accepted": v.accepted,
-                 "setpoints_rejected": dict(v.rejected), "setpoint_timeouts": v.timeouts,
-                 "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
-                for i, v in enumerate(self.vehicles)
-            ],
+            "vehicles": [{**v.report(), "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
+                         for i, v in enumerate(self.vehicles)],
         }
 
     def _impairment_report(self) -> dict | None:

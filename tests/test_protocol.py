@@ -93,9 +93,30 @@ def test_duplicate_ids_rejected(doc):
 
 
 def test_missing_field_is_named(doc):
+    del doc["vehicle_defaults"]["link_length_m"]
+    with pytest.raises(SystemConfigError, match=r"vehicle\[0\]\.link_length_m.*missing"):
+        system_from_dict(doc)
+
+
+def test_max_thrust_is_the_airframes_when_not_given(doc):
     del doc["vehicle_defaults"]["max_thrust_n"]
+    assert np.all(system_from_dict(doc).max_thrust == 4 * doc["vehicle_defaults"]["airframe"]["rotor_max_thrust_n"])
+    del doc["vehicle_defaults"]["airframe"]
     with pytest.raises(SystemConfigError, match=r"vehicle\[0\]\.max_thrust_n.*missing"):
         system_from_dict(doc)
+
+
+def test_airframes_are_validated_and_match_the_thrust_they_fly_with(doc):
+    doc["vehicle_defaults"]["airframe"]["frame"] = "hexa"
+    with pytest.raises(SystemConfigError, match="airframe.frame.*hexa"):
+        system_from_dict(doc)
+    doc["vehicle_defaults"]["airframe"]["frame"] = "quad_x"
+    doc["vehicle_defaults"]["airframe"]["rotor_max_thrust_n"] = 9.0
+    system = system_from_dict(doc)  # an ideal vehicle flies max_thrust_n; its rotors are not used
+    with pytest.raises(SystemConfigError, match=r"max_thrust_n.*40.0 N, but its airframe's rotors give 36.0 N"):
+        system.with_autopilots("ardupilot").require_airframes()
+    with pytest.raises(SystemConfigError, match="autopilot.*'betaflight'"):
+        system.with_autopilots("betaflight")
 
 
 def test_removing_vehicles_revalidates():
