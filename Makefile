@@ -17,6 +17,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.timing
+	$(PY) -m bench.plant_step
+	$(PY) -m bench.attitude_steps_figure
 	$(PY) -m bench.realtime
 	$(PY) -m bench.paper_example --out bench/results
 

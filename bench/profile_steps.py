@@ -26,8 +26,10 @@ import numpy as np
 from numba import njit
 
 from protocol.airframe import Airframe
+from protocol.system import load_system
 from protocol.mavlink_link import mavlink
 from sitl_plant.autopilots.ardupilot import ArduCopterFleet
+from sitl_plant.autopilots.ideal import IdealFleet
 from sitl_plant.autopilots.px4 import PX4Fleet
 from sitl_plant.clock import BootClock
 from sitl_plant.plant_kernel import _exp
@@ -74,8 +76,16 @@ def _px4_sih_quad() -> FreeVehicle:
                        gravity_mps2=9.8084, physics_rate_hz=250.0, actuator_delay_steps=1)
 
 
+def _paper_vehicle() -> FreeVehicle:
+    """A lee2014 vehicle with its share of the payload's weight, as it hovers carrying it."""
+    system = load_system("lee2014")
+    mass = system.total_mass / system.n
+    return FreeVehicle(mass, tuple(np.diag(system.vehicle_inertia[0])), system.airframes[0], gravity_mps2=system.gravity)
+
+
 AP_SITL_QUAD = _ap_sitl_quad()
 PX4_SIH_QUAD = _px4_sih_quad()
+PAPER_VEHICLE = _paper_vehicle()
 
 
 def copter_parm_overrides(path=COPTER_PARM) -> dict:
@@ -98,8 +108,10 @@ class FreeFlight:
         if profile == "ardupilot":
             self.fleet = ArduCopterFleet([0], [1], [vehicle.airframe], [parameters], [clock], 200.0,
                                          vehicle.environment)
-        else:
+        elif profile == "px4":
             self.fleet = PX4Fleet([0], [1], [vehicle.airframe], [parameters], [clock], 200.0)
+        else:  # the paper's law, with the lee2014 vehicle's gains and limits
+            self.fleet = IdealFleet(load_system("lee2014"), [0], [clock], 200.0, 1.0)
         self.autopilot = self.fleet.autopilots[0]
         self.v = vehicle
         self.dt = 1.0 / vehicle.physics_rate_hz
@@ -187,22 +199,27 @@ def _attitude_target(roll_deg: float, yaw_deg: float, thrust: float, type_mask: 
     return lambda: mavlink.MAVLink_set_attitude_target_message(0, 1, 1, type_mask, q, 0.0, 0.0, 0.0, thrust)
 
 
-def profile_steps(profile: str, vehicle: FreeVehicle, parameters: dict | None = None) -> Recording:
-    """The firmware step flight (see :mod:`bench.firmware_steps`) with the emulated ``profile``."""
+def profile_steps(profile: str, vehicle: FreeVehicle, parameters: dict | None = None,
+                  hover_thrust: float = 0.49) -> Recording:
+    """The firmware step flight (see :mod:`bench.firmware_steps`) with the emulated ``profile``; for px4
+    and ideal, which fly the thrust they are sent, ``hover_thrust`` is the vehicle's hover."""
     flight = FreeFlight(profile, vehicle, parameters or {})
     record = Recording()
     level = _attitude_target(0.0, 0.0, 0.0, 7)
+    arm = mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
     if profile == "ardupilot":
         flight.send(mavlink.MAVLink_param_set_message(1, 1, b"GUID_OPTIONS", 0.0, mavlink.MAV_PARAM_TYPE_INT32))
         flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 20, 0, 0, 0, 0, 0))
-        flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+        flight.send(arm)
         hover, climb, climb_s = 0.5, 0.75, 5.0
     else:
-        flight.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
-        flight.run(1.5, level)
-        flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0))
-        flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
-        hover, climb, climb_s = 0.49, 0.6, 2.0
+        if profile == "px4":
+            flight.run(1.5, level)
+            flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0))
+        else:
+            flight.send(mavlink.MAVLink_command_long_message(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, 20, 0, 0, 0, 0, 0))
+        flight.send(arm)
+        hover, climb, climb_s = hover_thrust, hover_thrust * 1.22, 2.0
     tilted = hover if profile == "ardupilot" else hover / math.cos(math.radians(ROLL_STEP_DEG))
     flight.run(climb_s, _attitude_target(0.0, 0.0, climb, 7), record)
     flight.run(3.0, _attitude_target(0.0, 0.0, hover, 7), record)

@@ -118,6 +118,7 @@ class PlantServer:
                                                  config.setpoint_timeout_s)
         self._thrust = np.zeros(n)
         self._moment = np.zeros((n, 3))
+        self._kinematics = None  # (state, vehicle positions, velocities) of the state last computed
         ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
         self.endpoints = [UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]), AUTOPILOT_COMPONENT_ID)
                           for i in range(n)]
@@ -421,10 +422,9 @@ class PlantServer:
         """
         state = self.state
         arrays = self.plant.state_arrays(state)
-        if any(f.needs_kinematics for f in self.fleets):
-            position, velocity = self.plant.vehicle_kinematics(state)
-        else:
-            position = velocity = None
+        if self._kinematics is None or self._kinematics[0] is not state:
+            self._kinematics = (state, *self.plant.vehicle_kinematics(state))
+        _, position, velocity = self._kinematics
         for fleet in self.fleets:
             fleet.forces(arrays, position, velocity, self.dt, self._thrust, self._moment)
         if self.phase == zenoh_link.PHASE_HELD:
@@ -441,7 +441,8 @@ class PlantServer:
             return
         self.state = self.plant.step(state, self._thrust, self._moment, self.dt)
         self._applied = (self._thrust.copy(), self._moment.copy())
-        self._check_end(np.array([v.armed for v in self.vehicles]))
+        self._kinematics = (self.state, *self.plant.vehicle_kinematics(self.state))  # for the next step too
+        self._check_end(self._kinematics[1])
 
     def _update_tensions(self):
         """Link tensions of the current state under the inputs in force (once per telemetry tick)."""
@@ -454,14 +455,15 @@ class PlantServer:
         self.stats.slack_ticks += int(slack.any())
         self._slack = slack
 
-    def _check_end(self, armed):
+    def _check_end(self, positions):
+        """A crash when the payload or a vehicle (``positions`` (n, 3), NED) reaches the ground; a landing
+        when all are disarmed with the payload slow and on its stand."""
         st = self.state
-        xi = vehicle_positions(self.system.attach, self.system.link_length, st)
-        if st.x0[2] >= self.ground_down or np.any(xi[:, 2] >= self.ground_down):
-            what = "payload" if st.x0[2] >= self.ground_down else f"vehicle {int(np.argmax(xi[:, 2]) + 1)}"
+        if st.x0[2] >= self.ground_down or positions[:, 2].max() >= self.ground_down:
+            what = "payload" if st.x0[2] >= self.ground_down else f"vehicle {int(np.argmax(positions[:, 2]) + 1)}"
             self._end(zenoh_link.PHASE_CRASHED, "crash", f"CRASH: {what} hit the ground at t={self.sim_time:.3f}s")
-        elif not armed.any() and np.linalg.norm(st.x0 - self.stand_position) < self.config.stand_radius_m \
-                and np.linalg.norm(st.v0) < 0.3:
+        elif (np.linalg.norm(st.x0 - self.stand_position) < self.config.stand_radius_m and np.linalg.norm(st.v0) < 0.3
+              and not any(v.armed for v in self.vehicles)):
             self._end(zenoh_link.PHASE_LANDED, "landed", f"landed on the stand at t={self.sim_time:.3f}s")
 
     def _end(self, phase, outcome, text):

@@ -466,10 +466,9 @@ class ArduCopterFleet(Fleet):
                           for row, i in enumerate(indices)])
 
     def forces(self, state_arrays, vehicle_position, vehicle_velocity, dt, thrust, moment) -> None:
-        idx = self.indices
-        R, Om = state_arrays[6], state_arrays[7]
-        k.step(self.params, self.memory, R[idx], Om[idx], vehicle_position[idx], vehicle_velocity[idx], dt,
-               self.actuator)
+        rows = self.rows
+        k.step(self.params, self.memory, state_arrays[6][rows], state_arrays[7][rows], vehicle_position[rows],
+               vehicle_velocity[rows], dt, self.actuator)
         rotor_forces(self.frames, self.rotor_command, self.actuator, dt, self._thrust, self._moment)
-        thrust[idx] = self._thrust
-        moment[idx] = self._moment
+        thrust[rows] = self._thrust
+        moment[rows] = self._moment

@@ -141,11 +141,12 @@ def param_value(name: str, value: float, index: int, count: int, param_type=mavl
 class Fleet:
     """The vehicles of one profile, their inner loops run together by a compiled kernel."""
 
-    needs_kinematics = True  # its vehicles' positions and velocities are passed to forces()
-
     def __init__(self, autopilots: list[Autopilot]):
         self.autopilots = autopilots
         self.indices = np.array([a.index for a in autopilots], dtype=np.int64)
+        # Vehicles of one profile usually sit side by side: then their rows are views, not copies.
+        consecutive = np.array_equal(self.indices, np.arange(self.indices[0], self.indices[0] + len(self.indices)))
+        self.rows = slice(int(self.indices[0]), int(self.indices[-1]) + 1) if consecutive else self.indices
 
     def forces(self, state_arrays, vehicle_position, vehicle_velocity, dt: float, thrust, moment) -> None:
         """One physics step of ``dt`` s of every vehicle's inner loop: write its thrust (N) and moment

@@ -264,7 +264,6 @@ def _forces(demand, indices, R, Om, thrust, moment):
 
 
 class IdealFleet(Fleet):
-    needs_kinematics = False
     def __init__(self, system: System, indices: list[int], clocks, telemetry_rate_hz: float, setpoint_timeout_s: float):
         self.demand = np.zeros(len(indices), DEMAND)
         g = system.attitude_gains

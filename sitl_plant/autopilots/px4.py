@@ -497,9 +497,9 @@ class PX4Fleet(Fleet):
                           for row, i in enumerate(indices)])
 
     def forces(self, state_arrays, vehicle_position, vehicle_velocity, dt, thrust, moment) -> None:
-        idx = self.indices
-        k.step(self.params, self.memory, state_arrays[6][idx], state_arrays[7][idx], vehicle_velocity[idx], dt,
+        rows = self.rows
+        k.step(self.params, self.memory, state_arrays[6][rows], state_arrays[7][rows], vehicle_velocity[rows], dt,
                self.actuator)
         rotor_forces(self.frames, self.rotor_command, self.actuator, dt, self._thrust, self._moment)
-        thrust[idx] = self._thrust
-        moment[idx] = self._moment
+        thrust[rows] = self._thrust
+        moment[rows] = self._moment
