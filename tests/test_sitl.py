@@ -264,3 +264,20 @@ def _run_mavproxy(mavproxy, plant, cwd) -> str:
         proc.kill()
     return seen
 
+
+
+def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
+    """`--autopilot ideal,ardupilot,px4`: one plant, three personalities, each answering as its own."""
+    with running_plant(tmp_path, "--autopilot", "ideal,ardupilot,px4") as plant:
+        links = connect(plant)
+        pump(links, 1.2)
+        beats = {vid: links.vehicles[vid] for vid in (1, 2, 3)}
+        # ArduCopter streams nothing unasked; PX4 its normal link's ATTITUDE_QUATERNION at 10 Hz; ideal at 200 Hz.
+        assert beats[1].attitude is not None and beats[3].attitude is not None and beats[2].attitude is None
+        assert links.command(2, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) == mavlink.MAV_RESULT_ACCEPTED
+        # PX4: the receiver's ACCEPTED at once, then the commander's answer: main mode 20 does not exist
+        assert links.command(3, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        stats = plant.stop()
+    assert [v["profile"] for v in stats["vehicles"]] == ["ideal", "ardupilot", "px4"]
+    assert [v["mode"] for v in stats["vehicles"]][1] == 20
+    assert stats["vehicles"][2]["nav_state"] == [4, 3]  # PX4 refused main mode 20: still AUTO_LOITER
