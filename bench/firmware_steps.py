@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import UdpEndpoint, command_long, gcs_heartbeat, mavlink
-from sitl_plant.firmware import ARDUCOPTER, PX4_DIR, SHARED, start_px4
+from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4
 
 COPTER_PARM = SHARED / "ardupilot" / "copter.parm"
 
@@ -272,3 +272,169 @@ if __name__ == "__main__":
     for name, run in (("ardupilot", ardupilot_steps), ("px4", px4_steps)):
         rec = run()
         print(name, json.dumps(recording_metrics(rec), indent=1))
+
+
+def ardupilot_json_steps(vehicle, defaults: list[Path], binary: Path = ARDUCOPTER, timeout_s: float = 180.0) -> Recording:
+    """The same flight with the real ArduCopter flying *our* physics (``--model JSON``): a free rigid body
+    with ``vehicle``'s airframe (``bench.profile_steps.FreeVehicle``), through ``sitl_plant.firmware.ardupilot_json``."""
+    import threading
+
+    from sitl_plant.firmware.ardupilot_json import JsonLink
+    from sitl_plant.motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces
+
+    from .profile_steps import rigid_body_step
+
+    workdir = Path(tempfile.mkdtemp(prefix="arducopter-json-"))
+    client = Client(target_system=1)
+    link = JsonLink(0)
+    proc = subprocess.Popen([str(binary), "--model", "JSON:127.0.0.1", "--sim-port-out", str(link.port), "--defaults", ",".join(map(str, defaults)), "-w",
+                             "--serial0", f"udpclient:127.0.0.1:{client.port}", "--sysid", "1"],
+                            cwd=workdir, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stop = threading.Event()
+    frames = np.zeros(1, AIRFRAME)
+    frames[0] = airframe_record(vehicle.airframe)
+    command, actuator = np.zeros((1, MAX_ROTORS)), np.zeros((1, MAX_ROTORS))
+    thrust, moment = np.zeros(1), np.zeros((1, 3))
+    R, Om, pos, vel = np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3)
+    J, damping = np.array(vehicle.inertia_kgm2, dtype=float), np.array(vehicle.angular_damping_nms, dtype=float)
+    dt = 1.0 / vehicle.physics_rate_hz
+
+    def physics():
+        t = 0.0
+        while not stop.is_set():
+            if not link.receive(0.5):
+                continue
+            actuator[0, :4] = (link.pwm[:4] - 1000.0) / 1000.0
+            rotor_forces(frames, command, actuator, dt, thrust, moment)
+            accel = rigid_body_step(R, Om, pos, vel, thrust[0], moment[0], J, damping, vehicle.mass_kg,
+                                    vehicle.linear_drag_ns_m, vehicle.gravity_mps2, dt)
+            t += dt
+            specific = R.T @ (accel - np.array([0.0, 0.0, vehicle.gravity_mps2]))
+            from protocol.geometry import rotation_to_quaternion
+            link.answer(int(round(t * 1e6)), Om, specific, pos, vel, rotation_to_quaternion(R))
+
+    thread = threading.Thread(target=physics, daemon=True)
+    thread.start()
+    record = Recording()
+    deadline = time.monotonic() + timeout_s
+    try:
+        while client.address is None:
+            client.poll()
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise RuntimeError("no MAVLink from arducopter")
+            time.sleep(0.01)
+        client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 5000)
+        client.set_param("GUID_OPTIONS", 0, mavlink.MAV_PARAM_TYPE_INT32)
+        while True:
+            client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 20)
+            if client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mavlink.MAV_RESULT_ACCEPTED:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"arming refused: {client.texts[-5:]}")
+            time.sleep(1.0)
+        _fly_steps(client, hover_thrust=0.5, climb_thrust=0.75, climb_s=5.0, record=record)
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        client.close()
+        link.close()
+        _stop(proc)
+        shutil.rmtree(workdir, ignore_errors=True)
+    return record
+
+
+def px4_mavlink_steps(vehicle, airframe_text: str, px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> Recording:
+    """The same flight with the real PX4 flying *our* physics (``simulator_mavlink``, ``sitl_plant.firmware.
+    px4_simulator``): a free rigid body with ``vehicle``'s airframe, the airframe file ``airframe_text``
+    (``sitl_plant.firmware.tuning.px4_airframe``), HIL_SENSOR at 250 Hz, physics at 1 kHz."""
+    import threading
+
+    from protocol.geometry import rotation_to_quaternion  # noqa: F401  (kept for symmetry with the JSON runner)
+    from sitl_plant.firmware.processes import px4_romfs
+    from sitl_plant.firmware.px4_simulator import SimulatorLink
+    from sitl_plant.motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces
+
+    from .profile_steps import rigid_body_step
+
+    workdir = Path(tempfile.mkdtemp(prefix="px4-mavlink-"))
+    client = Client(target_system=1)
+    link = SimulatorLink(0, 1)
+    etc = px4_romfs(px4_dir, workdir / "etc", {22000: ("steps", airframe_text)}, telemetry=True)
+    env = {"PX4_SYS_AUTOSTART": "22000", "PX4_GCS_REMOTE_PORT": str(client.port), "PX4_SIMULATOR": "", "PX4_SIM_MODEL": ""}
+    proc = start_px4(px4_dir, workdir / "vehicle", 0, env, subprocess.DEVNULL, etc=etc)
+    stop = threading.Event()
+    frames = np.zeros(1, AIRFRAME)
+    frames[0] = airframe_record(vehicle.airframe)
+    f = frames[0]
+    command, actuator = np.zeros((1, MAX_ROTORS)), np.zeros((1, MAX_ROTORS))
+    thrust, moment = np.zeros(1), np.zeros((1, 3))
+    R, Om, pos, vel = np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3)
+    J, damping = np.array(vehicle.inertia_kgm2, dtype=float), np.array(vehicle.angular_damping_nms, dtype=float)
+    dt = 1.0 / vehicle.physics_rate_hz
+    substeps = int(round(0.004 / dt))
+    failure = []
+
+    def physics():
+        try:
+            if not link.accept(60.0):
+                raise RuntimeError("PX4 did not connect")
+            t_us, answering, accel = 0, False, np.zeros(3)
+            while not stop.is_set():
+                t_us += 4000
+                specific = R.T @ (accel - np.array([0.0, 0.0, vehicle.gravity_mps2]))
+                link.send_sensors(t_us, Om, specific, R, pos, vel, with_gps=(t_us // 4000) % 25 == 1)
+                if answering:
+                    if not link.receive(5.0):
+                        raise RuntimeError("PX4 stopped answering")
+                else:
+                    answering = link.receive(0.0)
+                    time.sleep(0.001)
+                u = np.clip(link.controls[:4], 0.0, 1.0)
+                actuator[0, :4] = np.where(link.armed & (u > 0), f["spin_min"] + u * (f["spin_max"] - f["spin_min"]), 0.0)
+                for _ in range(substeps):
+                    rotor_forces(frames, command, actuator, dt, thrust, moment)
+                    accel = rigid_body_step(R, Om, pos, vel, thrust[0], moment[0], J, damping, vehicle.mass_kg,
+                                            vehicle.linear_drag_ns_m, vehicle.gravity_mps2, dt)
+        except Exception as exc:  # reported by the caller
+            failure.append(exc)
+
+    thread = threading.Thread(target=physics, daemon=True)
+    thread.start()
+    record = Recording()
+    try:
+        _offboard_and_arm(client, proc, time.monotonic() + timeout_s, failure)
+        hover = vehicle.mass_kg * vehicle.gravity_mps2 / vehicle.airframe.max_thrust_n
+        _fly_steps(client, hover_thrust=hover, climb_thrust=min(0.9, 1.6 * hover), climb_s=2.0, record=record)
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+        client.close()
+        link.close()
+        _stop(proc)
+        shutil.rmtree(workdir, ignore_errors=True)
+    return record
+
+
+def _offboard_and_arm(client: Client, proc, deadline: float, failure: list) -> None:
+    """OFFBOARD after 1.5 s of setpoints (PX4 refuses it without), then arm, retried until accepted."""
+    while client.address is None:
+        client.poll()
+        if failure or time.monotonic() > deadline or proc.poll() is not None:
+            raise RuntimeError(f"no MAVLink from px4 {failure}")
+        time.sleep(0.01)
+    client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 5000)
+    level = quaternion_from_euler(0.0, 0.0, 0.0)
+    end = time.monotonic() + 1.5
+    while time.monotonic() < end:
+        client.setpoint(level, 0.0)
+        client.poll()
+        time.sleep(0.02)
+    while True:
+        client.setpoint(level, 0.0)
+        mode = client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0, wait_s=0.2)
+        armed = client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, wait_s=0.2) if mode == 0 else None
+        if armed == mavlink.MAV_RESULT_ACCEPTED:
+            return
+        if failure or time.monotonic() > deadline:
+            raise RuntimeError(f"OFFBOARD/arming refused: {client.texts[-5:]} {failure}")
+        time.sleep(0.1)

@@ -160,17 +160,17 @@ class FreeFlight:
             self.pending.append((thrust, moment))
             thrust, moment = self.pending.pop(0)
         v = self.v
-        _rigid_body_step(self.R[0], self.Om[0], self.pos[0], self.vel[0], thrust[0], moment[0],
+        rigid_body_step(self.R[0], self.Om[0], self.pos[0], self.vel[0], thrust[0], moment[0],
                          np.array(v.inertia_kgm2, dtype=float), np.array(v.angular_damping_nms, dtype=float),
                          v.mass_kg, v.linear_drag_ns_m, v.gravity_mps2, self.dt)
         self.t += self.dt
 
 
 @njit(cache=True)
-def _rigid_body_step(R, Om, pos, vel, thrust, moment, J, damping, mass, drag, g, dt):
+def rigid_body_step(R, Om, pos, vel, thrust, moment, J, damping, mass, drag, g, dt):
     """Semi-implicit Euler, as ArduPilot SITL's SIM_Aircraft::update_dynamics: body rates first (principal
     inertia ``J``), the attitude by the new rates, then velocity and position; the ground (z = 0) holds
-    the vehicle level and still."""
+    the vehicle level and still. Returns the acceleration (NED, m/s^2) of the step."""
     w = Om.copy()
     gyro = np.array([(J[1] - J[2]) * w[1] * w[2], (J[2] - J[0]) * w[2] * w[0], (J[0] - J[1]) * w[0] * w[1]])
     for a in range(3):
@@ -178,16 +178,19 @@ def _rigid_body_step(R, Om, pos, vel, thrust, moment, J, damping, mass, drag, g,
     step = np.empty((3, 3))
     _exp(Om * dt, step)
     R[:, :] = R @ step
+    accel = np.empty(3)
     for a in range(3):
-        accel = (g if a == 2 else 0.0) - thrust / mass * R[a, 2] - drag / mass * vel[a]
-        vel[a] += accel * dt
+        accel[a] = (g if a == 2 else 0.0) - thrust / mass * R[a, 2] - drag / mass * vel[a]
+        vel[a] += accel[a] * dt
         pos[a] += vel[a] * dt
     if pos[2] >= 0.0 and vel[2] >= 0.0:
         pos[2] = 0.0
         vel[:] = 0.0
+        accel[:] = 0.0
         yaw = np.arctan2(R[1, 0], R[0, 0])
         _exp(np.array([0.0, 0.0, yaw]), R)
         Om[:] = 0.0
+    return accel
 
 
 def _euler(R: np.ndarray) -> tuple[float, float, float]:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import gcs_heartbeat, mavlink
-from sitl_plant.firmware import PX4_DIR, start_px4
+from sitl_plant.firmware.processes import PX4_DIR, start_px4
 
 from .firmware_steps import Client, Recording, _stop, quaternion_from_euler
 from .profile_steps import PX4_SIH_QUAD, FreeFlight

@@ -12,6 +12,8 @@ from protocol.state import resting_state
 from protocol.system import load_system
 from protocol import zenoh_link
 
+from .firmware import parse_firmware
+from .firmware.fleets import FirmwareFailed
 from .server import PlantConfig, run
 
 
@@ -44,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-prefix", default=zenoh_link.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
     p.add_argument("--impair", default=None,
                    help="link impairment in simulated time, e.g. delay=20ms,jitter=5ms,loss=10%% (see README)")
+    p.add_argument("--firmware", default=None,
+                   help="real firmware for every vehicle, or per vehicle comma-separated: ardupilot[=PATH] "
+                        "(default ../shared/ardupilot/arducopter), px4[=DIR] (default ../shared/px4), emulated")
+    p.add_argument("--firmware-dir", default=None,
+                   help="keep the firmwares' working directories (parameters, logs) here (default: a temporary one)")
     p.add_argument("--clock-seed", type=int, default=0,
                    help="seed of the vehicles' own boot clock offsets and drifts (default 0)")
     p.add_argument("--stats-file", default=None, help="write counters and latency statistics here on exit (JSON)")
@@ -71,6 +78,14 @@ def main(argv=None) -> int:
         except ValueError as exc:
             print(f"sitl-plant: --autopilot: {exc}", file=sys.stderr)
             return 2
+    try:
+        firmware = parse_firmware(args.firmware, system.n)
+        # a vehicle on firmware drives rotors: it needs an airframe, as the matching profile does
+        system = system.with_autopilots([spec.kind if spec else p for spec, p in zip(firmware, system.autopilots)])
+        system.require_airframes()
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"sitl-plant: --firmware: {exc}", file=sys.stderr)
+        return 2
     ports = None
     if args.vehicle_ports:
         ports = tuple(int(p) for p in args.vehicle_ports.split(","))
@@ -98,6 +113,8 @@ def main(argv=None) -> int:
         duration_s=args.duration,
         impair=args.impair,
         clock_seed=args.clock_seed,
+        firmware=firmware,
+        firmware_dir=args.firmware_dir,
     )
     try:
         from protocol.impairment import parse
@@ -108,7 +125,7 @@ def main(argv=None) -> int:
         return 2
     try:
         return run(config)
-    except PortInUseError as exc:
+    except (PortInUseError, FirmwareFailed) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
 

@@ -113,6 +113,13 @@ class CompiledPlant:
                 c(state.Omega0, dtype=float), c(state.q, dtype=float), c(state.omega, dtype=float),
                 c(state.R, dtype=float), c(state.Omega, dtype=float))
 
+    def vehicle_accelerations(self, state: SystemState, thrust, moment) -> np.ndarray:
+        """Every vehicle's acceleration (n, 3), m/s^2 NED, under thrust (n,) N and moment (n, 3) N m."""
+        acc = self.accelerations(state, thrust, moment)
+        x0, v0, R0, W0, q, omega, _, _ = self.state_arrays(state)
+        return plant_kernel.vehicle_accelerations(R0, W0, q, omega, acc.payload_accel, acc.payload_angular_accel,
+                                                  acc.link_angular_accel, self._constants[3], self._constants[5])
+
     def vehicle_kinematics(self, state: SystemState) -> tuple[np.ndarray, np.ndarray]:
         """Every vehicle's position and velocity (n, 3), m and m/s NED."""
         x0, v0, R0, W0, q, omega, _, _ = self.state_arrays(state)

@@ -303,3 +303,30 @@ def vehicle_kinematics(x0, v0, R0, W0, q, omega, attach, l):
             pos[i, a] = x0[a] + r - l[i] * q[i, a]
             vel[i, a] = v0[a] + rv - l[i] * w_q[a]
     return pos, vel
+
+
+@njit(cache=True)
+def vehicle_accelerations(R0, W0, q, omega, payload_accel, payload_angular_accel, link_angular_accel, attach, l):
+    """Each vehicle's acceleration (n, 3), m/s^2 NED, the second derivative of ``x0 + R0 rho_i - l_i q_i``:
+    ``a0 + R0 (dW0 x rho_i + W0 x (W0 x rho_i)) - l_i (domega_i x q_i + omega_i x (omega_i x q_i))``."""
+    n = q.shape[0]
+    out = np.empty((n, 3))
+    t1 = np.empty(3)
+    t2 = np.empty(3)
+    body = np.empty(3)
+    wq = np.empty(3)
+    wwq = np.empty(3)
+    dwq = np.empty(3)
+    for i in range(n):
+        _cross(payload_angular_accel, attach[i], t1)
+        _cross(W0, attach[i], t2)
+        _cross(W0, t2, body)
+        _cross(omega[i], q[i], wq)
+        _cross(omega[i], wq, wwq)
+        _cross(link_angular_accel[i], q[i], dwq)
+        for a in range(3):
+            rotated = 0.0
+            for b in range(3):
+                rotated += R0[a, b] * (t1[b] + body[b])
+            out[i, a] = payload_accel[a] + rotated - l[i] * (dwq[a] + wwq[a])
+    return out

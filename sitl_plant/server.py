@@ -46,6 +46,7 @@ from .autopilots.base import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
 )
 from .clock import vehicle_clocks
+from .firmware.fleets import FLEETS as FIRMWARE_FLEETS, FirmwareFailed, FirmwareFleet, sensor_frame
 from .integrator import CompiledPlant
 
 log = logging.getLogger("sitl_plant")
@@ -83,6 +84,8 @@ class PlantConfig:
     duration_s: float | None = None                  # stop after this much simulated time (None: until signalled)
     impair: str | None = None                        # link impairment spec (protocol.impairment), in simulated time
     clock_seed: int = 0                              # the vehicles' boot clock offsets and drifts (see .clock)
+    firmware: tuple = ()                             # per vehicle: a firmware.FirmwareSpec (real firmware) or None
+    firmware_dir: str | None = None                  # keep the firmwares' working directories and logs here
 
 
 @dataclass
@@ -114,8 +117,25 @@ class PlantServer:
         self.ground_down = (self.state.x0[2] + 0.2) if config.ground_down_m is None else config.ground_down_m
         # Each vehicle's autopilot (its profile: ideal, ardupilot or px4), and per profile a fleet
         # whose compiled kernel runs their inner loops every physics step.
+        # Real firmware flies the vehicles config.firmware names; the plant is their physics.
+        firmware = tuple(config.firmware) or (None,) * n
+        if len(firmware) != n:
+            raise ValueError(f"firmware: {len(firmware)} entries for {n} vehicles")
+        on_firmware = {i for i, spec in enumerate(firmware) if spec is not None}
         self.fleets, self.vehicles = make_fleets(s, vehicle_clocks(n, config.clock_seed), config.telemetry_rate_hz,
-                                                 config.setpoint_timeout_s)
+                                                 config.setpoint_timeout_s, skip=on_firmware)
+        self.firmware_fleets: list[FirmwareFleet] = []
+        for kind in sorted({spec.kind for spec in firmware if spec is not None}):
+            specs = [(i, spec) for i, spec in enumerate(firmware) if spec is not None and spec.kind == kind]
+            paths = {spec.path for _, spec in specs}
+            if len(paths) > 1:
+                raise ValueError(f"firmware: one {kind} build per plant, got {sorted(map(str, paths))}")
+            fleet = FIRMWARE_FLEETS[kind]([i for i, _ in specs], s, paths.pop(), config.firmware_dir, self.dt,
+                                          seed=config.clock_seed)
+            self.firmware_fleets.append(fleet)
+            self.fleets.append(fleet)
+            for autopilot in fleet.autopilots:
+                self.vehicles[autopilot.index] = autopilot
         self._thrust = np.zeros(n)
         self._moment = np.zeros((n, 3))
         self._kinematics = None  # (state, vehicle positions, velocities) of the state last computed
@@ -156,6 +176,7 @@ class PlantServer:
         self._order = itertools.count()
         self._raw_setpoint_tick = [-1] * n  # newest stamp of a setpoint datagram that reached each socket
         self._awaiting_tick: int | None = None  # lockstep: a payload sample of this tick was released to the GCS
+        self._released_tick = -1  # the newest tick whose payload sample was released
         self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
         self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
         self._tick_ns: list = []  # wall time of each telemetry tick
@@ -186,6 +207,8 @@ class PlantServer:
             for fleet in self.fleets:
                 fleet.warm_up(self.plant.state_arrays(self.state), position, velocity, self.dt)
             log.info("kernels ready in %.1f s", time.monotonic() - started)
+            for fleet in self.firmware_fleets:  # each instance booted on the stand before we are ready
+                fleet.start(self._sensors_at_rest, self._stop)
             self._session = session
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
             self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
@@ -197,11 +220,16 @@ class PlantServer:
                      cfg.gcs_address, cfg.zenoh_listen or cfg.zenoh_connect, "lockstep" if cfg.lockstep else f"real time x{cfg.speed}")
             self._main_loop()
             token.undeclare()
+        except FirmwareFailed:
+            self.stats.outcome = "firmware failed"
+            raise
         finally:
             self._stop.set()
             session.close()
             for e in self.endpoints:
                 e.close()
+            for fleet in self.firmware_fleets:
+                fleet.close()
             self._write_stats()
         return self.stats
 
@@ -209,32 +237,37 @@ class PlantServer:
 
     def _receive_loop(self):
         """Timestamp datagrams as they arrive; the main loop handles them between physics steps."""
-        socks = {e.sock: i for i, e in enumerate(self.endpoints)}
+        socks = {e.sock: (i, False) for i, e in enumerate(self.endpoints)}
+        for fleet in self.firmware_fleets:  # and what the firmwares send, to pass on
+            socks.update({sock: (i, True) for sock, i in fleet.telemetry_sockets()})
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select(list(socks), [], [], 0.05)
             except (OSError, ValueError):
                 return
             for sock in ready:
-                i = socks[sock]
+                i, from_firmware = socks[sock]
                 while True:
                     try:
-                        data, address = sock.recvfrom(4096)
+                        data, address = sock.recvfrom(65536)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:
                         break
-                    self._inbox.put((i, data, address, time.monotonic_ns()))
+                    self._inbox.put((i, data, address, time.monotonic_ns(), from_firmware))
 
     def _process_inbox(self):
         while True:
             try:
-                i, data, address, arrival_ns = self._inbox.get_nowait()
+                i, data, address, arrival_ns, from_firmware = self._inbox.get_nowait()
             except queue.Empty:
                 return
+            if from_firmware:
+                self._relay_from_firmware(i, data, address)
+                continue
             for rx in self.endpoints[i].decode(data, address, arrival_ns):
                 if rx.message.get_type() == "SET_ATTITUDE_TARGET":
-                    stamp = self._state_tick_ms(i, int(rx.message.time_boot_ms))
+                    stamp = self._answered_tick(i, rx.message)
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
                     self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
                 if self._uplinks is None:
@@ -246,6 +279,27 @@ class PlantServer:
                         self._handle(i, item)
                     else:
                         heapq.heappush(self._incoming, (release, next(self._order), i, item))
+
+    def _relay_from_firmware(self, i, data, address):
+        """A firmware vehicle's datagram: noted (its HEARTBEAT), passed on from the vehicle's socket."""
+        vehicle = self.vehicles[i]
+        self._fleet_of(i).note_source(i, address)
+        vehicle.from_firmware(data)
+        self._send(i, data, vehicle.gcs_address or self.config.gcs_address)
+
+    def _fleet_of(self, i):
+        return next(f for f in self.firmware_fleets if i in f.indices)
+
+    def _answered_tick(self, i, msg) -> int:
+        """The tick whose state a setpoint answers: by its stamp, on the vehicle's clock; for a firmware
+        vehicle, the newest state sent (a ground station cannot be expected to know which of the
+        firmware's own messages came from which plant tick)."""
+        if self._is_firmware(i):
+            return self._released_tick
+        return self._state_tick_ms(i, int(msg.time_boot_ms))
+
+    def _is_firmware(self, i) -> bool:
+        return getattr(self.vehicles[i], "to_firmware", None) is not None
 
     def _handle(self, i, rx):
         vehicle = self.vehicles[i]
@@ -306,6 +360,7 @@ class PlantServer:
         self._pub_links.put(links, timestamp=stamp)
         self._pub_payload.put(payload, timestamp=stamp)
         self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
+        self._released_tick = max(self._released_tick, tick_ms)
 
     def _flush(self) -> None:
         """Deliver the delayed packets whose time has come, in both directions."""
@@ -331,7 +386,8 @@ class PlantServer:
         return int(round(round(sim_ms / period_ms) * period_ms))
 
     def _record_latency(self, vehicle, arrival_ns):
-        tick = self._state_tick_ms(vehicle.index, vehicle.setpoint.time_boot_ms)
+        tick = (self._released_tick if self._is_firmware(vehicle.index)
+                else self._state_tick_ms(vehicle.index, vehicle.setpoint.time_boot_ms))
         sent = self._tick_sent_ns.get(tick)
         if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
             self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
@@ -352,7 +408,7 @@ class PlantServer:
                 self._tick()
                 self._tick_ns.append(time.perf_counter_ns() - t0)
             self._flush()
-            if cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING and self._awaiting_tick is not None:
+            if self._locked() and self._awaiting_tick is not None:
                 self._wait_for_setpoints(self._awaiting_tick)
                 next_wall = time.monotonic()
             self._awaiting_tick = None
@@ -365,7 +421,7 @@ class PlantServer:
             self.sim_time = step_index * self.dt
             if cfg.duration_s is not None and self.sim_time >= cfg.duration_s:
                 break
-            if not (cfg.lockstep and self.phase == zenoh_link.PHASE_FLYING):
+            if not self._locked():
                 next_wall += wall_dt
                 delay = next_wall - time.monotonic()
                 if delay > 0:
@@ -374,6 +430,11 @@ class PlantServer:
                     self.stats.overruns += 1  # a telemetry tick starts more than one physics step late
                 if delay < -0.1:  # far behind (the machine stalled): resynchronize rather than sprint
                     next_wall = time.monotonic()
+
+    def _locked(self) -> bool:
+        """Lockstep holds the clock for the ground station in flight; with real firmware, from the start:
+        a firmware's state at take-off depends on when in its time each command reached it."""
+        return self.config.lockstep and (self.phase == zenoh_link.PHASE_FLYING or bool(self.firmware_fleets))
 
     def _wait_for_setpoints(self, tick: int):
         """Lockstep: hold simulated time until the ground controller has answered the state of ``tick``.
@@ -387,13 +448,15 @@ class PlantServer:
         deadline = time.monotonic() + self.config.lockstep_timeout_s
         first_seen = None
         previous_tick = tick - int(round(self.steps_per_tick * self.dt * 1000))
+        flying = self.phase == zenoh_link.PHASE_FLYING
         while not self._stop.is_set():
             self._process_inbox()
-            armed = [i for i, v in enumerate(self.vehicles) if v.armed]
-            answered = [i for i in armed if self._raw_setpoint_tick[i] >= tick]
+            # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
+            candidates = [i for i, v in enumerate(self.vehicles) if v.armed] if flying else list(range(len(self.vehicles)))
+            answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
             # Vehicles the ground controller answered last tick are expected now; one it has stopped
             # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
-            expected = [i for i in armed if self._raw_setpoint_tick[i] >= previous_tick] or armed
+            expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
             if all(i in answered for i in expected):
                 return
             now = time.monotonic()
@@ -425,6 +488,10 @@ class PlantServer:
         if self._kinematics is None or self._kinematics[0] is not state:
             self._kinematics = (state, *self.plant.vehicle_kinematics(state))
         _, position, velocity = self._kinematics
+        if self.firmware_fleets:  # each firmware's motor outputs for this state, before the forces
+            sensors = _once(lambda: self._sensors(state, position, velocity))
+            for fleet in self.firmware_fleets:
+                fleet.exchange(self._step_index, self.sim_time, sensors)
         for fleet in self.fleets:
             fleet.forces(arrays, position, velocity, self.dt, self._thrust, self._moment)
         if self.phase == zenoh_link.PHASE_HELD:
@@ -443,6 +510,20 @@ class PlantServer:
         self._applied = (self._thrust.copy(), self._moment.copy())
         self._kinematics = (self.state, *self.plant.vehicle_kinematics(self.state))  # for the next step too
         self._check_end(self._kinematics[1])
+
+    def _sensors(self, state, position, velocity):
+        """Every vehicle's attitude, gyro, specific force, position and velocity, as its firmware's
+        sensors take them: on the stand (and after the flight's end) at rest; in flight under the
+        thrusts and moments of the last step."""
+        if self.phase == zenoh_link.PHASE_FLYING:
+            accel = self.plant.vehicle_accelerations(state, *self._applied)
+        else:
+            accel = np.zeros((self.system.n, 3))
+        return state.R, state.Omega, sensor_frame(state.R, accel, self.system.gravity), position, velocity
+
+    def _sensors_at_rest(self):
+        _, position, velocity = self._kinematics or (None, *self.plant.vehicle_kinematics(self.state))
+        return self._sensors(self.state, position, velocity)
 
     def _update_tensions(self):
         """Link tensions of the current state under the inputs in force (once per telemetry tick)."""
@@ -475,6 +556,8 @@ class PlantServer:
 
     def _broadcast(self, severity, text):
         for i, v in enumerate(self.vehicles):
+            if self._is_firmware(i):
+                continue  # its MAVLink is the firmware's own: the plant adds nothing in its name
             self._send(i, statustext(severity, text).pack(self.endpoints[i].encoder), v.gcs_address or self.config.gcs_address)
 
     # -- outgoing telemetry ----------------------------------------------------------
@@ -482,6 +565,8 @@ class PlantServer:
     def _tick(self):
         """Telemetry for this instant: MAVLink per vehicle, payload and links over Zenoh, timers."""
         self.stats.ticks += 1
+        for fleet in self.firmware_fleets:
+            fleet.check_alive()
         tick_ms = int(round(self.sim_time * 1000))
         flying = self.phase == zenoh_link.PHASE_FLYING
         if flying and self._step_index == self._flight_start_step + self.steps_per_tick:
@@ -576,6 +661,7 @@ class PlantServer:
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
             "vehicles": [{**v.report(), "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
                          for i, v in enumerate(self.vehicles)],
+            "firmware": [fleet.report() for fleet in self.firmware_fleets],
         }
 
     def _impairment_report(self) -> dict | None:
@@ -594,6 +680,17 @@ class PlantServer:
     def _write_stats(self):
         if self.config.stats_file:
             Path(self.config.stats_file).write_text(json.dumps(self.report(), indent=2))
+
+
+def _once(compute):
+    """``compute`` called at most once, however often the result is asked for."""
+    result = []
+
+    def get():
+        if not result:
+            result.append(compute())
+        return result[0]
+    return get
 
 
 def _percentiles(values, scale=1.0) -> dict:

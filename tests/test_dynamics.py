@@ -153,3 +153,15 @@ def test_compiled_plant_rejects_non_finite_input(system):
         plant.step(state, np.array([np.nan, 1.0, 1.0]), np.zeros((3, 3)), 1e-3)
     with pytest.raises(ValueError, match="dt"):
         plant.step(state, np.ones(3), np.zeros((3, 3)), float("nan"))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_vehicle_accelerations_match_newton_euler(system, seed):
+    """What a firmware's accelerometer is given (sitl_plant.firmware): each vehicle's acceleration."""
+    rng = np.random.default_rng(100 + seed)
+    state = random_state(system, rng, speed=2.0)
+    thrust = rng.uniform(0, 30, size=system.n)
+    moment = rng.normal(size=(system.n, 3))
+    ours = CompiledPlant(system).vehicle_accelerations(state, thrust, moment)
+    ref = newton_euler_accelerations(system, state, thrust, moment)["vehicle_accel"]
+    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)

@@ -12,8 +12,9 @@ from protocol.system import System
 from .base import Autopilot, Fleet
 
 
-def make_fleets(system: System, clocks, telemetry_rate_hz: float, setpoint_timeout_s: float):
-    """The fleets of ``system``'s vehicles by profile, and every vehicle's autopilot in index order."""
+def make_fleets(system: System, clocks, telemetry_rate_hz: float, setpoint_timeout_s: float, skip=()):
+    """The fleets of ``system``'s vehicles by profile, and every vehicle's autopilot in index order
+    (None at the indices in ``skip``, which are flown by something else: real firmware)."""
     from .ardupilot import ArduCopterFleet
     from .ideal import IdealFleet
     from .px4 import PX4Fleet
@@ -21,6 +22,8 @@ def make_fleets(system: System, clocks, telemetry_rate_hz: float, setpoint_timeo
     system.require_airframes()
     by_profile: dict[str, list[int]] = {}
     for i, profile in enumerate(system.autopilots):
+        if i in skip:
+            continue
         by_profile.setdefault(profile, []).append(i)
     fleets: list[Fleet] = []
     for profile, indices in by_profile.items():

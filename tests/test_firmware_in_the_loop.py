@@ -1,0 +1,106 @@
+"""Real ArduCopter and PX4 firmware in the loop, the plant as their physics (layer 4).
+
+Each test starts ``sitl-plant --firmware ...`` with three instances and flies it with the
+simple ground-station script of ``bench.firmware_hover``: arm (GUIDED_NOGPS; OFFBOARD after a
+setpoint stream), take off with the payload and hold a hover, in lockstep. Skipped, with the
+reason, where a firmware build is absent (../shared/ardupilot, ../shared/px4).
+"""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from bench.firmware_hover import CLIMB_M, fly_hover
+from protocol.mavlink_link import UdpEndpoint, gcs_heartbeat, mavlink
+from sitl_plant.firmware import ARDUCOPTER, PX4_DIR
+
+from .sitl_helpers import running_plant
+
+needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCopter SITL build at {ARDUCOPTER}")
+needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").exists(), reason=f"no PX4 SITL build at {PX4_DIR}")
+
+HOVER_S = 6.0
+
+
+def _assert_hovers(run):
+    """Took off, and over the last half of the flight held the payload near the hover point."""
+    summary = run.summary()
+    assert not run.timed_out, f"run cut off: {summary}\n{run.plant_log[-3000:]}"
+    assert summary["flight_s"] >= HOVER_S - 0.01, f"no full flight: {summary}\n{run.texts[-10:]}"
+    fl = run.flight
+    start = run.samples[0, 3:6]
+    late = fl[fl[:, 1] >= HOVER_S / 2]
+    height = start[2] - late[:, 5]
+    assert np.all(np.abs(height - CLIMB_M) < 0.25), f"height {height.min():.3f}..{height.max():.3f} m: {summary}"
+    assert np.all(np.hypot(*(late[:, 3:5] - start[:2]).T) < 0.3), summary
+    assert all(v["armed"] for v in run.stats["vehicles"])
+    assert all(not v["dead"] and v["timeouts"] == 0 for f in run.stats["firmware"] for v in f["vehicles"])
+    return summary
+
+
+@needs_ardupilot
+def test_three_arducopters_carry_the_payload_and_two_lockstep_runs_agree_bit_for_bit():
+    first = fly_hover("ardupilot", hover_s=HOVER_S)
+    _assert_hovers(first)
+    second = fly_hover("ardupilot", hover_s=HOVER_S)
+    _assert_hovers(second)
+    assert first.stats["flight_started_s"] == second.stats["flight_started_s"]
+    # Every payload sample of the flight, bit for bit: ArduPilot's SITL runs its whole loop in the
+    # plant's steps, and what the ground station sends reaches it on the same step every run.
+    np.testing.assert_array_equal(first.flight, second.flight)
+
+
+@needs_px4
+def test_three_px4s_carry_the_payload_and_two_lockstep_runs_agree_closely():
+    first = fly_hover("px4", hover_s=HOVER_S)
+    _assert_hovers(first)
+    second = fly_hover("px4", hover_s=HOVER_S)
+    _assert_hovers(second)
+    # Not bit for bit: PX4 takes its MAVLink (the arming command, the setpoints) on threads outside
+    # its lockstep (MavlinkReceiver, Commander), so a command can land a step early or late. Measured
+    # here: the flights start within one 5 ms tick, and the payloads' paths drift apart by 1 to 7 cm
+    # in 6 s of hover (the script holds the position only loosely).
+    assert abs(first.stats["flight_started_s"] - second.stats["flight_started_s"]) <= 0.0101
+    m = min(len(first.flight), len(second.flight))
+    assert np.abs(first.flight[:m, 3:6] - second.flight[:m, 3:6]).max() < 0.15
+
+
+@needs_ardupilot
+def test_a_firmware_that_dies_in_flight_is_reported_and_the_plant_goes_on(tmp_path):
+    run = fly_hover("ardupilot", hover_s=4.0, kill=(3, 1.0), workdir=tmp_path)
+    assert not run.timed_out, run.plant_log[-3000:]
+    assert "vehicle 3: ardupilot exited with code -9" in run.plant_log, run.plant_log[-3000:]
+    dead = {v["id"]: v["dead"] for v in run.stats["firmware"][0]["vehicles"]}
+    assert dead == {1: False, 2: False, 3: True}
+    # The plant kept its clock going: without vehicle 3's rotors the payload comes down, or the run ran out
+    fl = run.flight
+    assert fl[-1, 1] > 1.2 and (run.stats["outcome"] == "crash" or fl[-1, 1] >= 4.0), run.summary()
+
+
+@needs_ardupilot
+@needs_px4
+def test_a_mixed_fleet_of_ardupilot_px4_and_an_emulated_vehicle(tmp_path):
+    """One plant, three autopilots: each vehicle's HEARTBEAT comes from its own (MAV_AUTOPILOT_*)."""
+    gs = UdpEndpoint(("127.0.0.1", 0), 255, 190)
+    try:
+        with running_plant(tmp_path, "--firmware", "ardupilot,px4,emulated", "--autopilot", "ardupilot") as plant:
+            # the plant was pointed at its own chosen port; listen there instead
+            gs.close()
+            gs = UdpEndpoint(("127.0.0.1", plant.gcs_port), 255, 190)
+            seen = {}
+            deadline = time.monotonic() + 30
+            while len(seen) < 3 and time.monotonic() < deadline:
+                for rx in gs.receive():
+                    msg = rx.message
+                    if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
+                        seen[msg.get_srcSystem()] = msg.autopilot
+                        gs.send(gcs_heartbeat(), rx.address)
+                time.sleep(0.01)
+        stats = json.loads(plant.stats_file.read_text())
+    finally:
+        gs.close()
+    assert seen == {1: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 2: mavlink.MAV_AUTOPILOT_PX4,
+                    3: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}, seen
+    assert [f["kind"] for f in stats["firmware"]] == ["ardupilot", "px4"]
