@@ -19,6 +19,8 @@ bench: $(STAMP)
 	$(PY) -m bench.timing
 	$(PY) -m bench.plant_step
 	$(PY) -m bench.attitude_steps_figure
+	$(PY) -m bench.firmware_throughput
+	$(PY) -m bench.firmware_physics_steps
 	$(PY) -m bench.realtime
 	$(PY) -m bench.paper_example --out bench/results
 

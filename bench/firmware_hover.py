@@ -8,7 +8,8 @@ hold the payload over its start, with a collective from the payload's height err
 * ArduCopter (GUIDED_NOGPS, GUID_OPTIONS 0): the thrust field is a climb rate (0.5 holds the
   height; ``mode_guided.cpp`` ``set_angle``: (t - 0.5) 2 WPNAV_SPEED_UP up, 2 WPNAV_SPEED_DN down);
 * PX4 (OFFBOARD, type_mask 7): the thrust field is the collective, about the vehicle's hover
-  thrust (``tuning.hover_thrust_fraction``).
+  thrust (``tuning.hover_thrust_fraction``);
+* the emulated ``ideal`` vehicle (GUIDED_NOGPS, thrust as thrust): the same collective.
 
 Everything it does happens on the plant's clock: each payload sample is answered with a setpoint
 to every vehicle (which in lockstep is what lets the plant go on), HEARTBEATs once a simulated
@@ -86,17 +87,17 @@ class HoverRun:
 
 def fly_hover(firmware: str | None, *, emulated: str | None = None, hover_s: float = 6.0, lockstep: bool = True,
               kill: tuple[int, float] | None = None, timeout_s: float = 400.0, workdir: Path | None = None,
-              plant_args: tuple = ()) -> HoverRun:
+              plant_args: tuple = (), system_name: str = "lee2014") -> HoverRun:
     """One run: ``firmware`` (``ardupilot``, ``px4``, or a ``--firmware`` list) or ``emulated`` (a profile);
     ``kill`` = (vehicle id, flight time s): SIGKILL that vehicle's firmware then."""
-    system = load_system("lee2014")
+    system = load_system(system_name)
     kind = (firmware or emulated).split(",")[0].split("=")[0]
     own = workdir is None
     workdir = Path(tempfile.mkdtemp(prefix="hover-")) if own else Path(workdir)
     gs = UdpEndpoint(("127.0.0.1", 0), 255, 190)
     endpoint = f"unixsock-stream/{workdir / 'zenoh.sock'}"
     stats_file = workdir / "plant_stats.json"
-    cmd = [sys.executable, "-m", "sitl_plant.cli", "--gcs", "%s:%d" % gs.address, "--vehicle-ports", "0,0,0",
+    cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", system_name, "--gcs", "%s:%d" % gs.address, "--vehicle-ports", "0,0,0",
            "--zenoh-listen", endpoint, "--stats-file", str(stats_file), "-v", "--firmware-dir", str(workdir / "firmware"),
            *(["--lockstep"] if lockstep else []), *(["--firmware", firmware] if firmware else ["--autopilot", emulated]),
            *plant_args]
@@ -222,7 +223,7 @@ class _Script:
             if t >= self.next_heartbeat:
                 self.gs.send(gcs_heartbeat(), self.addresses[vid])
             if t >= self.next_mode:
-                mode = ARDUPILOT_GUIDED_NOGPS if self.kind == "ardupilot" else PX4_OFFBOARD
+                mode = PX4_OFFBOARD if self.kind == "px4" else ARDUPILOT_GUIDED_NOGPS
                 self.gs.send(command_long(vid, mavlink.MAV_CMD_DO_SET_MODE, 1, mode, 0), self.addresses[vid])
             if t >= self.next_arm and self.acks.get((vid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM)) != mavlink.MAV_RESULT_ACCEPTED:
                 self.gs.send(command_long(vid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1), self.addresses[vid])

@@ -71,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--autopilot", default=None,
                       help="the plant's autopilot profile(s): ideal, ardupilot or px4, or one per vehicle "
                            "(default: the system description's)")
+    demo.add_argument("--firmware", default=None,
+                      help="real firmware in the loop (sitl-plant --firmware): ardupilot[=PATH], px4[=DIR] or "
+                           "emulated, for every vehicle or one per vehicle")
     sweep = sub.add_parser("sweep", help="robustness map: the figure-eight over a grid of delay and loss")
     sweep.add_argument("--system", default="lee2014")
     sweep.add_argument("--delays", default="0,20,40,60,80,100", help="one-way delays, ms (default %(default)s)")
@@ -198,7 +201,8 @@ def _demo(args, system) -> int:
                                   lockstep=args.lockstep, out=out, plots=not args.no_plots,
                                   feedforward=args.feedforward, progress=not args.quiet, impair=args.impair,
                                   initial_position=args.initial_position,
-                                  plant_args=("--autopilot", args.autopilot) if args.autopilot else (),
+                                  plant_args=(*(("--autopilot", args.autopilot) if args.autopilot else ()),
+                                              *(("--firmware", args.firmware) if args.firmware else ())),
                                   compensate_s=None if args.compensate is None else args.compensate / 1e3))
     print(format_summary(summary))
     print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', figures' if not args.no_plots else ''})")

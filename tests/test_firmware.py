@@ -9,7 +9,7 @@ from protocol.mavlink_link import mavlink, new_encoder
 from protocol.system import load_system
 from sitl_plant.firmware import FirmwareNotFound, parse_firmware
 from sitl_plant.firmware.ardupilot_json import JsonLink
-from sitl_plant.firmware.fleets import _fill, _holds_heartbeat, FILES, sensor_frame
+from sitl_plant.firmware.fleets import _holds_heartbeat, sensor_frame
 from sitl_plant.firmware.px4_simulator import SENSOR_FIELDS, SimulatorLink, isa_pressure_hpa
 from sitl_plant.firmware import tuning
 
@@ -111,11 +111,11 @@ def test_px4_allocation_matches_its_own_for_the_sih_quad():
 
 
 def test_parameter_templates_fill_and_refuse_missing_values():
-    text = _fill(FILES / "px4_airframe", dict(CA_ROTOR_COUNT=4, CA_ROTORS="x", THR_MDL_FAC=0.65, MC_ROLLRATE_K=1,
+    text = tuning.fill(tuning.FILES / "px4_airframe", dict(CA_ROTOR_COUNT=4, CA_ROTORS="x", THR_MDL_FAC=0.65, MC_ROLLRATE_K=1,
                                               MC_PITCHRATE_K=1, MC_YAWRATE_K=1))
     assert "${R}etc/init.d/rc.mc_defaults" in text and "THR_MDL_FAC 0.65" in text
     with pytest.raises(KeyError, match="FRAME_TYPE"):
-        _fill(FILES / "arducopter.parm", {})
+        tuning.fill(tuning.FILES / "arducopter.parm", {})
 
 
 def test_firmware_option(tmp_path):

@@ -24,7 +24,6 @@ A firmware that dies is reported (plant log, stats) and its rotors stop; the pla
 from __future__ import annotations
 
 import logging
-import re
 import shutil
 import socket
 import tempfile
@@ -45,7 +44,6 @@ from .px4_simulator import SimulatorLink
 
 log = logging.getLogger("sitl_plant")
 
-FILES = Path(__file__).with_name("files")
 EXCHANGE_TIMEOUT_S = 2.0  # longest wait for one instance's answer to one step (ArduPilot resends after ~1 s)
 BOOT_TIMEOUT_S = 120.0  # from start to its first HEARTBEAT
 PX4_SENSOR_PERIOD_S = 0.004  # HIL_SENSOR at 250 Hz (IMU_INTEG_RATE in px4-rc.simulator); HIL_GPS every 25th
@@ -341,22 +339,10 @@ class ArduPilotFirmwareFleet(FirmwareFleet):
         self.links = [JsonLink() for _ in indices]
 
     def parameter_file(self, row: int) -> Path:
-        """This vehicle's parameters (``files/arducopter.parm`` filled in), written to its directory."""
+        """This vehicle's parameters (:func:`.tuning.ardupilot_parameters`), written to its directory."""
         i = self.autopilots[row].index
-        frame = self.system.airframes[i]
-        inertia = np.diag(self.system.vehicle_inertia[i])
-        scale = tuning.ardupilot_gain_scale(frame, inertia)
-        hover = tuning.hover_thrust_fraction(self.system)[i]
-        # ArduCopter's defaults (roll, pitch: AC_AttitudeControl_Multi.cpp) and copter.parm's (yaw)
-        rate = {"RLL": (0.135, 0.135, 0.0036), "PIT": (0.135, 0.135, 0.0036), "YAW": (0.3, 0.02, 0.0)}
-        values = {"FRAME_TYPE": 1 if frame.frame == "quad_x" else 0, "MOT_THST_EXPO": frame.rotor_thrust_expo,
-                  "MOT_SPIN_MIN": frame.rotor_spin_min, "MOT_SPIN_MAX": frame.rotor_spin_max,
-                  "MOT_THST_HOVER": round(float(hover), 4)}
-        for axis, k in zip(("RLL", "PIT", "YAW"), scale):
-            p, i_gain, d = rate[axis]
-            values.update({f"ATC_RAT_{axis}_P": round(p * k, 4), f"ATC_RAT_{axis}_I": round(i_gain * k, 4),
-                           f"ATC_RAT_{axis}_D": round(d * k, 5)})
-        text = _fill(FILES / "arducopter.parm", values)
+        text = tuning.ardupilot_parameters(self.system.airframes[i], np.diag(self.system.vehicle_inertia[i]),
+                                           float(tuning.hover_thrust_fraction(self.system)[i]))
         path = self._workdir(row) / "cooperative-lift.parm"
         path.write_text(text)
         return path
@@ -440,33 +426,17 @@ class PX4FirmwareFleet(FirmwareFleet):
         return ("127.0.0.1", 18570 + row)  # its GCS link's own port (px4-rc.mavlink)
 
     def romfs(self) -> Path:
-        """A ROMFS for these instances: the build's ``etc/``, linked file by file, with our
-        ``px4-rc.mavlink`` and an airframe per vehicle (``files/px4_airframe`` filled in)."""
-        etc = self.workroot / "etc"
-        if etc.exists():
-            shutil.rmtree(etc)
-        shutil.copytree(processes.require(self.path / "etc", "the PX4 ROMFS"), etc, copy_function=_link)
-        (etc / "init.d-posix" / "px4-rc.mavlink").unlink()
-        shutil.copy(FILES / "px4-rc.mavlink", etc / "init.d-posix" / "px4-rc.mavlink")
+        """A ROMFS for these instances (:func:`.processes.px4_romfs`) with an airframe per vehicle
+        (:func:`.tuning.px4_airframe`)."""
         hover = tuning.hover_thrust_fraction(self.system)
+        airframes = {}
         for row, autopilot in enumerate(self.autopilots):
             i = autopilot.index
-            frame = self.system.airframes[i]
-            scale = tuning.px4_gain_scale(frame, np.diag(self.system.vehicle_inertia[i]))
-            xy, spins = frame.rotor_positions(), frame.rotor_spins()
-            rotors = "\n".join(f"param set-default CA_ROTOR{j}_PX {xy[j, 0]:.4f}\n"
-                               f"param set-default CA_ROTOR{j}_PY {xy[j, 1]:.4f}\n"
-                               f"param set-default CA_ROTOR{j}_KM {spins[j] * frame.rotor_torque_per_thrust_m:.4f}"
-                               for j in range(len(spins)))
-            text = _fill(FILES / "px4_airframe", dict(
-                CA_ROTOR_COUNT=len(spins), CA_ROTORS=rotors, THR_MDL_FAC=frame.rotor_thrust_expo,
-                MC_ROLLRATE_K=round(float(scale[0]), 4), MC_PITCHRATE_K=round(float(scale[1]), 4),
-                MC_YAWRATE_K=round(float(scale[2]), 4)))
-            text += (f"\n# This vehicle: its system id, and its hover thrust for its share of the payload\n"
-                     f"param set MAV_SYS_ID {autopilot.system_id}\n"
-                     f"param set-default MPC_THR_HOVER {float(hover[i]):.4f}\n")
-            (etc / "init.d-posix" / "airframes" / f"{self.airframe_number(row)}_cooperative_lift_{autopilot.system_id}").write_text(text)
-        return etc
+            airframes[self.airframe_number(row)] = (
+                f"cooperative_lift_{autopilot.system_id}",
+                tuning.px4_airframe(self.system.airframes[i], np.diag(self.system.vehicle_inertia[i]), float(hover[i]),
+                                    autopilot.system_id))
+        return processes.px4_romfs(self.path, self.workroot / "etc", airframes)
 
     @staticmethod
     def airframe_number(row: int) -> int:
@@ -559,17 +529,6 @@ class PX4FirmwareFleet(FirmwareFleet):
             link.close()
 
 
-def _fill(template: Path, values: dict) -> str:
-    """``template``'s text with each ``{NAME}`` replaced by ``values[NAME]`` (the files' own braces,
-    such as the shell's ``${R}``, are left alone)."""
-    text = template.read_text()
-    for name, value in values.items():
-        text = text.replace("{" + name + "}", str(value))
-    if missing := sorted(set(re.findall(r"(?<!\$)\{([A-Z][A-Z0-9_]+)\}", text))):
-        raise KeyError(f"{template.name}: no value for {missing}")
-    return text
-
-
 def _holds_heartbeat(data: bytes) -> bool:
     """Whether a datagram of MAVLink frames holds a HEARTBEAT (message id 0), read from the frame
     headers alone (MAVLink 2: 0xFD, length, flags, ..., 24-bit id at bytes 7-9; MAVLink 1: 0xFE, id at 5)."""
@@ -587,10 +546,6 @@ def _holds_heartbeat(data: bytes) -> bool:
         else:
             return True  # not frames as we know them: let the parser judge
     return False
-
-
-def _link(source, target) -> None:
-    Path(target).symlink_to(Path(source).resolve())
 
 
 FLEETS = {"ardupilot": ArduPilotFirmwareFleet, "px4": PX4FirmwareFleet}

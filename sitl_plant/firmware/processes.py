@@ -91,6 +91,27 @@ def px4_bin(px4_dir: Path, workdir: Path) -> Path:
     return bin_dir / "px4"
 
 
+FILES = Path(__file__).with_name("files")
+
+
+def px4_romfs(px4_dir: Path, etc: Path, airframes: dict[int, tuple[str, str]], telemetry: bool = True) -> Path:
+    """A ROMFS at ``etc``: the build's ``etc/``, linked file by file, with ``airframes`` added
+    (number -> (name, text): ``init.d-posix/airframes/<number>_<name>``, picked by PX4_SYS_AUTOSTART)
+    and, with ``telemetry``, our ``files/px4-rc.mavlink`` (its ground-station link only, sent to the
+    UDP port in PX4_GCS_REMOTE_PORT) in place of the stock one."""
+    etc = Path(etc)
+    if etc.exists():
+        shutil.rmtree(etc)
+    shutil.copytree(require(Path(px4_dir) / "etc", "the PX4 ROMFS"), etc,
+                    copy_function=lambda source, target: Path(target).symlink_to(Path(source).resolve()))
+    if telemetry:
+        (etc / "init.d-posix" / "px4-rc.mavlink").unlink()
+        shutil.copy(FILES / "px4-rc.mavlink", etc / "init.d-posix" / "px4-rc.mavlink")
+    for number, (name, text) in airframes.items():
+        (etc / "init.d-posix" / "airframes" / f"{number}_{name}").write_text(text)
+    return etc
+
+
 def start_px4(px4_dir: Path, workdir: Path, instance: int, env: dict, log, etc: Path | None = None) -> subprocess.Popen:
     """``px4 -d -i N -w WORKDIR ETC`` with ``env`` (airframe, simulator) added to ours; ``etc``: a ROMFS
     other than the build's own (default ``px4_dir/etc``)."""

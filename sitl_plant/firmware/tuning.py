@@ -15,6 +15,8 @@ plant writes, per vehicle (README "Real firmware in the loop" lists every line):
 from __future__ import annotations
 
 import math
+import re
+from pathlib import Path
 
 import numpy as np
 
@@ -37,6 +39,8 @@ PX4_SIH_QUAD = (
     Airframe("quad_x", 0.2 * math.sqrt(2), 5.0, rotor_time_constant_s=0.05, rotor_torque_per_thrust_m=0.02),
     (0.025, 0.025, 0.030),
 )
+FILES = Path(__file__).with_name("files")
+
 # PX4's allocator takes each rotor's yaw moment per thrust from CA_ROTORi_KM; sihsim_quadx sets 0.05,
 # which its own normalisation cancels for a symmetric frame.
 PX4_SIH_KM = 0.05
@@ -119,6 +123,52 @@ def px4_gain_scale(airframe: Airframe, inertia) -> np.ndarray:
     reference = px4_authority(*PX4_SIH_QUAD, km=PX4_SIH_KM)
     # sihsim's rotors make 0.1 N m of drag torque at full thrust whatever CA_ROTORi_KM says
     return reference / px4_authority(airframe, inertia)
+
+
+# ArduCopter's rate-loop defaults (roll, pitch: AC_AttitudeControl_Multi.cpp) and copter.parm's (yaw): P, I, D
+ARDUPILOT_RATE_DEFAULTS = {"RLL": (0.135, 0.135, 0.0036), "PIT": (0.135, 0.135, 0.0036), "YAW": (0.3, 0.02, 0.0)}
+
+
+def ardupilot_parameters(airframe: Airframe, inertia, hover: float) -> str:
+    """The ArduCopter parameter file for one vehicle (``files/arducopter.parm`` filled in): its frame,
+    ``hover`` (thrust fraction, MOT_THST_HOVER) and rate gains for its ``inertia`` (kg m^2, principal)."""
+    values = {"FRAME_TYPE": 1 if airframe.frame == "quad_x" else 0, "MOT_THST_EXPO": airframe.rotor_thrust_expo,
+              "MOT_SPIN_MIN": airframe.rotor_spin_min, "MOT_SPIN_MAX": airframe.rotor_spin_max,
+              "MOT_THST_HOVER": round(hover, 4)}
+    for axis, k in zip(("RLL", "PIT", "YAW"), ardupilot_gain_scale(airframe, inertia)):
+        p, i, d = ARDUPILOT_RATE_DEFAULTS[axis]
+        values.update({f"ATC_RAT_{axis}_P": round(p * k, 4), f"ATC_RAT_{axis}_I": round(i * k, 4),
+                       f"ATC_RAT_{axis}_D": round(d * k, 5)})
+    return fill(FILES / "arducopter.parm", values)
+
+
+def px4_airframe(airframe: Airframe, inertia, hover: float, system_id: int) -> str:
+    """The PX4 airframe file for one vehicle (``files/px4_airframe`` filled in): its rotors, thrust
+    curve, rate gains for its ``inertia``, and (appended) its system id and hover thrust fraction."""
+    scale = px4_gain_scale(airframe, inertia)
+    xy, spins = airframe.rotor_positions(), airframe.rotor_spins()
+    rotors = "\n".join(f"param set-default CA_ROTOR{j}_PX {xy[j, 0]:.4f}\n"
+                       f"param set-default CA_ROTOR{j}_PY {xy[j, 1]:.4f}\n"
+                       f"param set-default CA_ROTOR{j}_KM {spins[j] * airframe.rotor_torque_per_thrust_m:.4f}"
+                       for j in range(len(spins)))
+    text = fill(FILES / "px4_airframe", dict(
+        CA_ROTOR_COUNT=len(spins), CA_ROTORS=rotors, THR_MDL_FAC=airframe.rotor_thrust_expo,
+        MC_ROLLRATE_K=round(float(scale[0]), 4), MC_PITCHRATE_K=round(float(scale[1]), 4),
+        MC_YAWRATE_K=round(float(scale[2]), 4)))
+    return text + (f"\n# This vehicle: its system id, and its hover thrust for its share of the payload\n"
+                   f"param set MAV_SYS_ID {system_id}\n"
+                   f"param set-default MPC_THR_HOVER {hover:.4f}\n")
+
+
+def fill(template: Path, values: dict) -> str:
+    """``template``'s text with each ``{NAME}`` replaced by ``values[NAME]`` (the files' own braces,
+    such as the shell's ``${R}``, are left alone)."""
+    text = template.read_text()
+    for name, value in values.items():
+        text = text.replace("{" + name + "}", str(value))
+    if missing := sorted(set(re.findall(r"(?<!\$)\{([A-Z][A-Z0-9_]+)\}", text))):
+        raise KeyError(f"{template.name}: no value for {missing}")
+    return text
 
 
 def _frame(airframe: Airframe):
