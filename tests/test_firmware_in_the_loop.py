@@ -67,11 +67,13 @@ def test_three_px4s_carry_the_payload_and_two_lockstep_runs_agree_closely():
     assert np.abs(first.flight[:m, 3:6] - second.flight[:m, 3:6]).max() < 0.15
 
 
-@needs_ardupilot
-def test_a_firmware_that_dies_in_flight_is_reported_and_the_plant_goes_on(tmp_path):
-    run = fly_hover("ardupilot", hover_s=4.0, kill=(3, 1.0), workdir=tmp_path)
+@pytest.mark.parametrize("kind", [pytest.param("ardupilot", marks=needs_ardupilot), pytest.param("px4", marks=needs_px4)])
+def test_a_firmware_that_dies_in_flight_is_reported_and_the_plant_goes_on(tmp_path, kind):
+    """ArduCopter's servo packets stop (the plant waits 2 s, then finds the process gone); PX4's TCP
+    connection closes."""
+    run = fly_hover(kind, hover_s=4.0, kill=(3, 1.0), workdir=tmp_path)
     assert not run.timed_out, run.plant_log[-3000:]
-    assert "vehicle 3: ardupilot exited with code -9" in run.plant_log, run.plant_log[-3000:]
+    assert f"vehicle 3: {kind}" in run.plant_log and "its rotors stop" in run.plant_log, run.plant_log[-3000:]
     dead = {v["id"]: v["dead"] for v in run.stats["firmware"][0]["vehicles"]}
     assert dead == {1: False, 2: False, 3: True}
     # The plant kept its clock going: without vehicle 3's rotors the payload comes down, or the run ran out

@@ -29,6 +29,8 @@ import time
 
 import numpy as np
 
+from protocol.mavlink_link import PortInUseError
+
 MAGIC_16, MAGIC_32 = 18458, 29569
 _SERVO_16 = struct.Struct("<HHI16H")
 _SERVO_32 = struct.Struct("<HHI32H")
@@ -49,7 +51,7 @@ class JsonLink:
             self.sock.bind((host, port))
         except OSError as exc:
             self.sock.close()
-            raise OSError(f"cannot bind UDP {host}:{port} for ArduPilot's JSON physics: {exc.strerror}") from exc
+            raise PortInUseError(f"cannot bind UDP {host}:{port} for ArduPilot's JSON physics: {exc.strerror}") from exc
         self.port = self.sock.getsockname()[1]
         self.address = None  # the firmware's, learnt from its first packet
         self.frame_count = -1

@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from protocol.mavlink_link import mavlink
+from protocol.mavlink_link import PortInUseError, mavlink
 
 SIMULATOR_PORT = 4560  # + instance (px4-rc.mavlinksim)
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
@@ -63,8 +63,8 @@ class SimulatorLink:
             self.listener.bind(("127.0.0.1", self.port))
         except OSError as exc:
             self.listener.close()
-            raise OSError(f"cannot listen on TCP 127.0.0.1:{self.port} for PX4 instance {instance}'s simulator: "
-                          f"{exc.strerror}") from exc
+            raise PortInUseError(f"cannot listen on TCP 127.0.0.1:{self.port} for PX4 instance {instance}'s simulator: "
+                                 f"{exc.strerror} (another plant with PX4 firmware running?)") from exc
         self.listener.listen(1)
         self.conn: socket.socket | None = None
         self.encoder = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=51)
