@@ -99,6 +99,7 @@ class PlantStats:
     outcome: str = "running"
     flight_started_s: float | None = None
     flight_ended_s: float | None = None
+    release_thrust_ratio: float | None = None  # the vehicles' summed thrust over the system's weight when the stand let go
 
 
 class PlantServer:
@@ -502,6 +503,7 @@ class PlantServer:
                 self.flight_start = self.sim_time
                 self._flight_start_step = self._step_index
                 self.stats.flight_started_s = self.sim_time
+                self.stats.release_thrust_ratio = float(self._thrust.sum() / (self.system.total_mass * self.system.gravity))
                 self._broadcast(mavlink.MAV_SEVERITY_NOTICE, f"flight started at t={self.sim_time:.3f}s")
             return
         if self.phase != zenoh_link.PHASE_FLYING:
@@ -643,6 +645,7 @@ class PlantServer:
             "sim_time_s": self.sim_time,
             "flight_started_s": self.stats.flight_started_s,
             "flight_ended_s": self.stats.flight_ended_s,
+            "release_thrust_ratio": self.stats.release_thrust_ratio,
             "ticks": self.stats.ticks,
             "overruns": self.stats.overruns,
             "lockstep_timeouts": self.stats.lockstep_timeouts,
