@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="no setpoint is computed from data older than this (default 1.5)")
     fly_p.add_argument("--lost-after", type=float, default=3.0, metavar="S",
                        help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
+    fly_p.add_argument("--arm-timeout", type=float, default=60.0, metavar="S",
+                       help="how long refused arming is retried, every second (default 60)")
     fly_p.add_argument("--land-wait", type=float, default=10.0, metavar="S",
                        help="longest hold over the stand for the payload to settle before disarming (default 10)")
 
@@ -144,6 +146,7 @@ def _fly(args, system) -> int:
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
+        arm_timeout_s=args.arm_timeout,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
     ))
     if args.log_npz and result.log is not None:

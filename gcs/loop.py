@@ -30,7 +30,7 @@ import numpy as np
 
 from protocol import zenoh_link
 from protocol.errors import StateError
-from protocol.mavlink_link import TlogWriter, mavlink
+from protocol.mavlink_link import TlogWriter
 from protocol.state import SystemState
 from protocol.system import System, allocation_rank, normalized_from_thrust
 
@@ -39,14 +39,15 @@ from .control import ControlError, Controller
 from .metrics import FlightLog
 from .inputs import InputHealth, links_from_vehicles
 from .predictor import align_vehicles, predict
+from .setup import disarm_all, set_up, stream_rates
 from .trajectory import Hover, ReturnToRest, Then, named
 from .vehicles import VehicleError, VehicleLinks
 
 log = logging.getLogger("gcs")
 
 
-POSITION_RATE_HZ = 50.0
 GAP_INPUT_WAIT_S = 0.002
+STREAM_ASK_PERIOD_S = 1.0  # while waiting for a vehicle's first attitude: ask for its streams this often
 
 # Clock mapping (see .clocks): TIMESYNC every 0.2 s while waiting to fly, then every 40th cycle
 # (5 Hz at 200 Hz) that has its payload sample, just before that cycle's setpoints: a plant in
@@ -124,6 +125,7 @@ class FlyConfig:
     lost_after_s: float = 3.0      # a vehicle silent this long is lost for good: hold (see FlightLoop._check_lost)
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
+    arm_timeout_s: float = 60.0    # how long refused arming is retried (ArduCopter SITL: ~20 s of pre-arm failures)
 
 
 @dataclass
@@ -185,8 +187,8 @@ class GroundStation:
         # takes tens of seconds, which armed vehicles would spend waiting for setpoints.
         ctrl = Controller(self.config.system, feedforward=self.config.feedforward)
         _wait_for_everything(self.config, self.links, self.inputs, plant_gone)
-        _set_up(self.config, self.links)
-        return FlightLoop(self.config, self.links, self.inputs, ctrl).run()
+        found = set_up(self.links, self.config.system.autopilots, self.config.control_rate_hz, self.config.arm_timeout_s)
+        return FlightLoop(self.config, self.links, self.inputs, ctrl, found).run()
 
     def close(self) -> None:
         self.inputs.close()
@@ -223,6 +225,7 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
     told = False
     next_sync = 0.0
     sync_deadline = None  # set once all else is in: vehicles that never answer TIMESYNC are timed by arrival
+    next_stream_ask = 0.0
     while True:
         links.service()
         inputs.poll()
@@ -230,8 +233,14 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
         payload, link_sample = inputs.latest()
         missing = []
         if no_hb := links.missing_heartbeats():
-            missing.append(f"no HEARTBEAT from vehicle id(s) {no_hb} on UDP {links.endpoint.address}")
+            others = (f" (heard system id(s) {sorted(links.unknown_systems)}, not in the system description: "
+                      "is each vehicle's MAV_SYSID / MAV_SYS_ID set?)" if links.unknown_systems else "")
+            missing.append(f"no HEARTBEAT from vehicle id(s) {no_hb} on UDP {links.endpoint.address}{others}")
         no_att = [vid for vid, v in links.vehicles.items() if v.attitude is None]
+        if no_att and time.monotonic() >= next_stream_ask:
+            next_stream_ask = time.monotonic() + STREAM_ASK_PERIOD_S
+            for vid in no_att:
+                links.ask_streams(vid, stream_rates(config.control_rate_hz))
         if no_att and not no_hb:
             missing.append(f"no ATTITUDE_QUATERNION from vehicle id(s) {no_att}")
         if payload is None:
@@ -275,24 +284,10 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
         time.sleep(0.01)
 
 
-def _set_up(config: FlyConfig, links: VehicleLinks) -> None:
-    for vid in links.vehicles:
-        # The controller uses each vehicle's attitude and rates every cycle; positions only for monitoring.
-        links.set_message_interval(vid, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, config.control_rate_hz)
-        links.set_message_interval(vid, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, POSITION_RATE_HZ)
-        # ArduPilot reads SET_ATTITUDE_TARGET thrust as a climb rate unless GUID_OPTIONS bit 3 is set.
-        if not links.set_param(vid, "GUID_OPTIONS", 8.0):
-            log.warning("vehicle %d did not confirm GUID_OPTIONS=8 (thrust as thrust); an ArduPilot "
-                        "vehicle would read thrust as a climb rate", vid)
-        links.set_guided_nogps(vid)
-    links.command_all(list(links.vehicles), mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, what="arm")
-    log.info("vehicles %s armed in GUIDED_NOGPS", list(links.vehicles))
-
-
 class FlightLoop:
     """One flight's control cycles; see the module docstring for the sequence."""
 
-    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, ctrl: Controller):
+    def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, ctrl: Controller, autopilots=None):
         self.config, self.links, self.inputs = config, links, inputs
         s = self.system = config.system
         self.ctrl = ctrl
@@ -301,6 +296,8 @@ class FlightLoop:
                            if config.trajectory == "hover" else named(config.trajectory))
         self.ids = [int(v) for v in s.vehicle_ids]
         self.vehicles = [links.vehicles[v] for v in self.ids]
+        self.autopilots = autopilots or {}
+        self.type_masks = np.array([self.autopilots[v].type_mask if v in self.autopilots else 0 for v in self.ids])
         self.period = 1.0 / config.control_rate_hz
         self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
@@ -310,7 +307,7 @@ class FlightLoop:
         self.last_payload_seq = -1
         self.last_cycle_ms = -1
         self.counts = dict(missed=0, saturated=0, slack=0, control_errors=0, cycles=0, fallback_cycles=0,
-                           dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0)
+                           dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0, forced_disarms=0)
         self.compute, self.input_wait, self.timeline = [], [], []
         self.ahead = None  # (reference time, reference, feed-forward, trajectory) prepared for the next tick
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
@@ -599,9 +596,12 @@ class FlightLoop:
 
     def _disarm_all(self):
         try:
-            self.links.command_all(self.ids, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, what="disarm")
+            forced = disarm_all(self.links, self.ids)
         except VehicleError as exc:
             log.error("%s", exc)
+            return
+        if forced:
+            self.counts["forced_disarms"] = len(forced)
 
     def _state(self, payload, link_sample, ages) -> SystemState:
         q, omega = link_sample.q, link_sample.omega
@@ -678,8 +678,10 @@ class FlightLoop:
             # Only with this tick's payload sample in: through a gap in them the reference clock as
             # we reckon it stands still in lockstep (its newest sample's time), and the exchange would be wrong.
             self.links.request_timesync(send)
+        if self.links.keepalive is not None:
+            self.links.keepalive = None  # the set-up's stream (PX4) ends with the flight's first setpoints
         self.links.send_attitude_targets(send, state_ms, cmd.attitude[idx], cmd.body_rate[idx],
-                                         normalized_from_thrust(self.system, cmd.thrust)[idx])
+                                         normalized_from_thrust(self.system, cmd.thrust)[idx], self.type_masks[idx])
         self.compute.append((time.perf_counter_ns() - started) / 1e6)
         self.last_cycle_ms = state_ms
         self.counts["cycles"] += 1

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import time
 from dataclasses import dataclass, field
 
@@ -21,8 +22,8 @@ from protocol.geometry import rotation_to_quaternion
 
 from .clocks import ReferenceClock, VehicleClock
 from protocol.mavlink_link import (
-    GCS_COMPONENT_ID, GCS_SYSTEM_ID, GUIDED_NOGPS, TlogWriter, UdpEndpoint, attitude_from_message, attitude_target,
-    command_long, gcs_heartbeat, mavlink,
+    AUTOPILOT_COMPONENT_ID, GCS_COMPONENT_ID, GCS_SYSTEM_ID, TlogWriter, UdpEndpoint, attitude_from_message,
+    attitude_target, command_long, gcs_heartbeat, mavlink,
 )
 
 log = logging.getLogger("gcs")
@@ -41,6 +42,10 @@ class VehicleError(RuntimeError):
     """A vehicle did not do what it was asked (no answer, or a refusal); says which and what."""
 
 
+def _param_name(param_id) -> str:
+    return param_id.rstrip("\x00") if isinstance(param_id, str) else param_id.decode(errors="replace").rstrip("\x00")
+
+
 @dataclass
 class VehicleTelemetry:
     """What the ground station knows of one vehicle, newest first."""
@@ -50,6 +55,7 @@ class VehicleTelemetry:
     last_heartbeat_ns: int = 0
     armed: bool = False
     custom_mode: int = -1
+    autopilot: int = -1  # HEARTBEAT.autopilot (MAV_AUTOPILOT): who we are talking to
     attitude: np.ndarray | None = None  # (3, 3) body FRD to NED
     body_rate: np.ndarray | None = None  # (3,) rad/s
     attitude_boot_ms: int = -1  # the vehicle's own stamp (its boot clock): orders its samples
@@ -62,6 +68,7 @@ class VehicleTelemetry:
     clock: VehicleClock = field(default_factory=VehicleClock)
     acks: dict = field(default_factory=dict)  # command id -> (result, arrival ns)
     params: dict = field(default_factory=dict)
+    param_errors: dict = field(default_factory=dict)  # name -> MAV_PARAM_ERROR (PX4's PARAM_ERROR)
     statustext: list = field(default_factory=list)
     statustext_id: int = 0  # id of the last STATUSTEXT, whose chunks are joined
     stale_samples: int = 0  # telemetry older than what we had, dropped
@@ -89,8 +96,11 @@ class VehicleLinks:
         self.vehicles = {int(v): VehicleTelemetry(int(v)) for v in vehicle_ids}
         self.reference = reference  # None: no reference clock (tests that only talk MAVLink)
         self.unknown_sources = 0
+        self.unknown_systems: set[int] = set()  # vehicles heard whose system id is not in the description
         self.setpoints_sent = 0
         self._next_heartbeat = 0.0
+        # Called on every service() while set-up waits (PX4's pre-arm setpoint stream): see .setup.
+        self.keepalive = None
 
     def fileno(self) -> int:
         return self.endpoint.fileno()
@@ -108,6 +118,8 @@ class VehicleLinks:
         received = self.endpoint.receive()
         for rx in received:
             self._handle(rx)
+        if self.keepalive is not None:
+            self.keepalive()
         return len(received)
 
     def _handle(self, rx):
@@ -115,15 +127,20 @@ class VehicleLinks:
         v = self.vehicles.get(msg.get_srcSystem())
         if v is None:
             self.unknown_sources += 1
+            if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
+                self.unknown_systems.add(msg.get_srcSystem())
             return
         v.address = rx.address
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             if msg.type == mavlink.MAV_TYPE_GCS:
                 return
+            if msg.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
+                return  # a camera or companion of the same system: its mode and arming are not the vehicle's
             v.last_heartbeat_ns = rx.arrival_ns
             v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             v.custom_mode = int(msg.custom_mode)
+            v.autopilot = int(msg.autopilot)
         elif kind == "ATTITUDE_QUATERNION":
             if msg.time_boot_ms <= v.attitude_boot_ms:
                 v.stale_samples += 1
@@ -148,7 +165,14 @@ class VehicleLinks:
         elif kind == "COMMAND_ACK":
             v.acks[int(msg.command)] = (int(msg.result), rx.arrival_ns)
         elif kind == "PARAM_VALUE":
-            v.params[msg.param_id.rstrip("\x00") if isinstance(msg.param_id, str) else msg.param_id] = msg.param_value
+            value = msg.param_value
+            if v.autopilot == mavlink.MAV_AUTOPILOT_PX4 and msg.param_type == mavlink.MAV_PARAM_TYPE_INT32:
+                # PX4 copies an integer's bytes into the float field (MavlinkParametersManager::send_param);
+                # ArduPilot casts every type to float.
+                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            v.params[_param_name(msg.param_id)] = value
+        elif kind == "PARAM_ERROR":
+            v.param_errors[_param_name(msg.param_id)] = int(msg.error)
         elif kind == "STATUSTEXT":
             text = msg.text.rstrip("\x00") if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             if getattr(msg, "id", 0) and msg.chunk_seq > 0 and v.statustext and v.statustext_id == msg.id:
@@ -211,12 +235,21 @@ class VehicleLinks:
 
     def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = COMMAND_TIMEOUT_S,
                     retries: int = COMMAND_RETRIES) -> None:
-        """Send one COMMAND_LONG to every vehicle at once, then collect the acks, resending to the silent ones.
+        """:meth:`command_each`, and VehicleError naming the first vehicle that refused."""
+        for vid, result in self.command_each(system_ids, command, *params, what=what, timeout_s=timeout_s,
+                                             retries=retries).items():
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                raise VehicleError(f"vehicle {vid} refused to {what}: {self.refusal(vid, result)}")
+
+    def command_each(self, system_ids, command: int, *params: float, what: str, timeout_s: float = COMMAND_TIMEOUT_S,
+                     retries: int = COMMAND_RETRIES) -> dict[int, int]:
+        """Send one COMMAND_LONG to every vehicle at once, then collect the acks, resending to the silent
+        ones; returns each vehicle's MAV_RESULT. VehicleError if some never answer.
 
         For arming and disarming a team together: one at a time, a delayed link would leave the
         first vehicles disarmed while the last still carry the payload.
         """
-        pending = set(system_ids)
+        pending, results = set(system_ids), {}
         for attempt in range(retries + 1):
             sent = time.monotonic_ns()
             for vid in pending:
@@ -227,13 +260,28 @@ class VehicleLinks:
                 for vid in list(pending):
                     ack = self.vehicles[vid].acks.get(command)
                     if ack is not None and ack[1] >= sent:
-                        if ack[0] != mavlink.MAV_RESULT_ACCEPTED:
-                            raise VehicleError(f"vehicle {vid} refused to {what}: {RESULT_NAMES.get(ack[0], ack[0])}")
+                        results[vid] = ack[0]
                         pending.discard(vid)
                 time.sleep(0.001)
             if not pending:
-                return
+                return results
         raise VehicleError(f"vehicle(s) {sorted(pending)}: no COMMAND_ACK to {what} after {retries + 1} tries")
+
+    def refusal(self, system_id: int, result: int) -> str:
+        """A refusal's result name and the vehicle's last STATUSTEXT (where it says why)."""
+        said = self.vehicles[system_id].statustext
+        return f"{RESULT_NAMES.get(result, result)}" + (f" ({said[-1]})" if said else "")
+
+    def ask_streams(self, system_id: int, rates_hz: dict[int, float]) -> None:
+        """SET_MESSAGE_INTERVAL for each message, sent once and not waited for: ArduPilot sends no
+        ATTITUDE_QUATERNION until asked (its SRn_ rates are 0 on a new link), so the wait for the
+        first attitude asks while it waits; :meth:`set_message_interval` then confirms."""
+        v = self.vehicles[system_id]
+        if v.address is None:
+            return
+        for message_id, rate_hz in rates_hz.items():
+            self.endpoint.send(command_long(system_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz),
+                               v.address)
 
     def require(self, system_id: int, command: int, *params: float, what: str) -> None:
         result = self.command(system_id, command, *params)
@@ -244,34 +292,50 @@ class VehicleLinks:
         self.require(system_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz,
                      what=f"stream message {message_id} at {rate_hz} Hz")
 
-    def set_guided_nogps(self, system_id: int) -> None:
-        self.require(system_id, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED_NOGPS,
-                     what="enter GUIDED_NOGPS")
-
     def arm(self, system_id: int, arm: bool = True) -> None:
         self.require(system_id, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0 if arm else 0.0,
                      what="arm" if arm else "disarm")
 
     def set_param(self, system_id: int, name: str, value: float, timeout_s: float = COMMAND_TIMEOUT_S,
                   retries: int = COMMAND_RETRIES) -> bool:
-        """PARAM_SET (retried) and wait for the PARAM_VALUE echo; False if the vehicle did not confirm."""
+        """PARAM_SET (retried) and wait for the PARAM_VALUE echo; False if the vehicle did not confirm
+        (no echo, a PARAM_ERROR, or an echo of another value)."""
+        msg = mavlink.MAVLink_param_set_message(system_id, AUTOPILOT_COMPONENT_ID, name.encode(), float(value),
+                                                mavlink.MAV_PARAM_TYPE_REAL32)
+        echoed = self._param_exchange(system_id, name, msg, timeout_s, retries)
+        return echoed is not None and math.isclose(echoed, value, rel_tol=1e-6, abs_tol=1e-6)
+
+    def read_param(self, system_id: int, name: str, timeout_s: float = COMMAND_TIMEOUT_S,
+                   retries: int = COMMAND_RETRIES) -> float | None:
+        """PARAM_REQUEST_READ (retried); the value, or None if the vehicle has no such parameter
+        (PARAM_ERROR, PX4) or never answers (ArduPilot's answer to an unknown name)."""
+        msg = mavlink.MAVLink_param_request_read_message(system_id, AUTOPILOT_COMPONENT_ID, name.encode(), -1)
+        return self._param_exchange(system_id, name, msg, timeout_s, retries)
+
+    def _param_exchange(self, system_id: int, name: str, msg, timeout_s: float, retries: int) -> float | None:
         v = self.vehicles[system_id]
+        if v.address is None:
+            raise VehicleError(f"vehicle {system_id}: no heartbeat yet, cannot ask for parameter {name}")
         v.params.pop(name, None)
-        msg = mavlink.MAVLink_param_set_message(system_id, 1, name.encode(), float(value), mavlink.MAV_PARAM_TYPE_REAL32)
+        v.param_errors.pop(name, None)
         for _ in range(retries + 1):
             self.endpoint.send(msg, v.address)
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 self.service()
                 if name in v.params:
-                    return math.isclose(v.params[name], value)
+                    return float(v.params[name])
+                if name in v.param_errors:
+                    return None
                 time.sleep(0.002)
-        return False
+        return None
 
     # -- setpoints -------------------------------------------------------------------
 
-    def send_attitude_targets(self, system_ids, state_time_ms: int, attitude, body_rate, throttle) -> None:
-        """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1.
+    def send_attitude_targets(self, system_ids, state_time_ms: int, attitude, body_rate, throttle,
+                              type_masks=None) -> None:
+        """One SET_ATTITUDE_TARGET per vehicle: attitude (n, 3, 3), body_rate (n, 3) rad/s, throttle (n,) 0..1,
+        ``type_masks`` (n,) per vehicle's autopilot (None: 0, every field used).
 
         Each is stamped with the time of the state it was computed from (``state_time_ms``, reference
         clock) on that vehicle's own clock: a plant in lockstep tells by it which state was answered.
@@ -280,7 +344,7 @@ class VehicleLinks:
         # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
         # the packing of the others' (each send also wakes the receiver, which takes a while here).
         packets = [attitude_target(self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i],
-                                   throttle[i]).pack(self.endpoint.encoder)
+                                   throttle[i], 0 if type_masks is None else type_masks[i]).pack(self.endpoint.encoder)
                    for i, vid in enumerate(system_ids)]
         for vid, data in zip(system_ids, packets):
             self.endpoint.send_raw(data, self.vehicles[vid].address)

@@ -24,6 +24,20 @@ from .geometry import quaternion_to_rotation
 COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "GUIDED_NOGPS": 20}
 GUIDED_NOGPS = COPTER_MODES["GUIDED_NOGPS"]
 
+# PX4 main modes (src/modules/commander/px4_custom_mode.h, PX4_CUSTOM_MAIN_MODE_*); a HEARTBEAT's
+# custom_mode is main << 16 | sub << 24, and DO_SET_MODE takes (custom flag, main, sub).
+PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_OFFBOARD = PX4_MAIN_MODES["OFFBOARD"]
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    """The HEARTBEAT custom_mode of PX4 main mode ``main`` and sub mode ``sub`` (``px4_custom_mode.h``)."""
+    return (main << 16) | (sub << 24)
+
+
+def px4_main_mode(custom_mode: int) -> int:
+    return (int(custom_mode) >> 16) & 0xFF
+
 # SET_ATTITUDE_TARGET type_mask bits.
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
 IGNORE_THROTTLE, IGNORE_ATTITUDE = 64, 128
@@ -192,11 +206,13 @@ class TlogWriter:
 # --- message builders and readers (frames: NED / FRD, quaternion [w, x, y, z]) ---------
 
 
-def attitude_target(time_boot_ms: int, target_system: int, q: np.ndarray, body_rate: np.ndarray, throttle: float):
+def attitude_target(time_boot_ms: int, target_system: int, q: np.ndarray, body_rate: np.ndarray, throttle: float,
+                    type_mask: int = 0):
     """SET_ATTITUDE_TARGET with attitude quaternion ``q = [w, x, y, z]`` (body FRD to NED, see
-    :func:`protocol.geometry.rotation_to_quaternion`), body rates (rad/s) and normalized thrust; type_mask 0."""
+    :func:`protocol.geometry.rotation_to_quaternion`), body rates (rad/s) and normalized thrust; type_mask 0
+    unless told (PX4 is sent ALL_RATES: see gcs.autopilots.px4)."""
     return mavlink.MAVLink_set_attitude_target_message(
-        int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, 0,
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, AUTOPILOT_COMPONENT_ID, int(type_mask),
         [float(v) for v in q], float(body_rate[0]), float(body_rate[1]), float(body_rate[2]), float(throttle),
     )
 

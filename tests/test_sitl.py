@@ -15,7 +15,7 @@ import zenoh
 from gcs.demo import DemoConfig, run_demo
 from gcs.loop import ConnectionTimeout, FlyConfig, fly
 from protocol import zenoh_link
-from protocol.mavlink_link import attitude_target, mavlink
+from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
 from protocol.system import load_system
 
 from .sitl_helpers import connect, pump, running_plant
@@ -106,6 +106,11 @@ def _attitude_stamps(tlog) -> dict:
     return stamps
 
 
+def guided_nogps(links, vid):
+    links.require(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, GUIDED_NOGPS,
+                  what="enter GUIDED_NOGPS")
+
+
 def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
@@ -116,7 +121,7 @@ def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
         links.arm(1)
         send()
         pump(links, 0.1)
-        links.set_guided_nogps(1)
+        guided_nogps(links, 1)
         send()
         pump(links, 0.2)
         stats = plant.stop()
@@ -129,7 +134,7 @@ def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
 def test_malformed_setpoints_and_datagrams_are_counted_and_dropped(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
-        links.set_guided_nogps(1)
+        guided_nogps(links, 1)
         links.arm(1)
         addr = links.vehicles[1].address
         msg = mavlink.MAVLink_set_attitude_target_message
@@ -170,7 +175,7 @@ def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
     with running_plant(tmp_path, "--ground", "100") as plant:
         links = connect(plant)
         for vid in (1, 2, 3):
-            links.set_guided_nogps(vid)
+            guided_nogps(links, vid)
             links.arm(vid)
         _stream(links, [1, 2, 3], 0.5)
         _stream(links, [1, 3], 1.6)          # vehicle 2 hears nothing for 1.6 s
@@ -187,7 +192,7 @@ def test_ground_contact_ends_the_flight_as_a_crash(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
         for vid in (1, 2, 3):
-            links.set_guided_nogps(vid)
+            guided_nogps(links, vid)
             links.arm(vid)
         _stream(links, [1, 2, 3], 1.5, throttle=0.0)  # motors idle: it falls 0.2 m onto the ground
         texts = [t for v in links.vehicles.values() for t in v.statustext]

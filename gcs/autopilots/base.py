@@ -1,0 +1,80 @@
+"""The interface every autopilot's knowledge fills in; :mod:`gcs.setup` runs it."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from protocol.mavlink_link import FORCE_ARM_MAGIC, mavlink
+
+from ..vehicles import VehicleError, VehicleLinks, VehicleTelemetry
+
+# A HEARTBEAT comes once a second: a mode change shows in one within about that.
+MODE_CONFIRM_S = 3.0
+
+
+@dataclass
+class Autopilot:
+    """One vehicle's autopilot as the ground station deals with it."""
+
+    name = "autopilot"
+    # SET_ATTITUDE_TARGET type_mask: which fields the autopilot should read.
+    type_mask = 0
+    # Needs setpoints streaming before it takes the flying mode or arms (PX4's offboard signal).
+    stream_before_arming = False
+    # Filled in by configure(): how long the vehicle flies on without setpoints before its failsafe,
+    # and what that failsafe does (for the lost-vehicle report).
+    setpoint_timeout_s: float = 1.0
+    failsafe: str = ""
+    settings: dict = field(default_factory=dict)  # parameter -> value read or set, for the run's summary
+
+    def configure(self, links: VehicleLinks, vid: int) -> None:
+        """Read, set and verify the parameters the flight depends on; VehicleError if one cannot be."""
+
+    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
+        """The mode that flies SET_ATTITUDE_TARGET; VehicleError if refused."""
+        raise NotImplementedError
+
+    def in_flying_mode(self, v: VehicleTelemetry) -> bool:
+        raise NotImplementedError
+
+    def retry_arming(self, result: int) -> bool:
+        """Whether a refused arming is worth trying again (pre-arm checks that pass with time)."""
+        return result in (mavlink.MAV_RESULT_TEMPORARILY_REJECTED, mavlink.MAV_RESULT_FAILED)
+
+    # -- shared steps --------------------------------------------------------------------------
+
+    @staticmethod
+    def require_param(links: VehicleLinks, vid: int, name: str, value: float, why: str) -> None:
+        """Set ``name`` and see it echoed with that value; VehicleError (the set-up stops) otherwise."""
+        if not links.set_param(vid, name, value):
+            got = links.vehicles[vid].params.get(name)
+            error = links.vehicles[vid].param_errors.get(name)
+            detail = (f"PARAM_ERROR {error}" if error is not None else
+                      f"echoed {got:g}" if got is not None else "no PARAM_VALUE echo")
+            raise VehicleError(f"vehicle {vid}: could not set {name} = {value:g} ({detail}); {why}")
+
+    def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> None:
+        """DO_SET_MODE, then the HEARTBEAT's word for it: PX4 acknowledges a mode command twice (its
+        MAVLink receiver ACCEPTED at once, then the commander's own result, ``Commander::handle_command``),
+        so an ACCEPTED alone is not the mode. VehicleError if refused or not seen within MODE_CONFIRM_S."""
+        v = links.vehicles[vid]
+        result = links.command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params)
+        accepted_ns = v.acks[mavlink.MAV_CMD_DO_SET_MODE][1]
+        deadline = time.monotonic() + MODE_CONFIRM_S
+        while result == mavlink.MAV_RESULT_ACCEPTED and not self.in_flying_mode(v):
+            if time.monotonic() > deadline:
+                raise VehicleError(f"vehicle {vid} accepted {what} but its HEARTBEAT did not show it within "
+                                   f"{MODE_CONFIRM_S:g} s (custom_mode {v.custom_mode:#x})")
+            links.service()
+            later = v.acks[mavlink.MAV_CMD_DO_SET_MODE]
+            if later[1] > accepted_ns:
+                result, accepted_ns = later
+            time.sleep(0.005)
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise VehicleError(f"vehicle {vid} refused to enter {what}: {links.refusal(vid, result)}")
+
+
+# A disarm that the autopilot refuses while it thinks it is flying (ArduCopter
+# AP_Arming_Copter::disarm, PX4 Commander::disarm: "not landed") is forced with this param2.
+FORCE_DISARM = float(FORCE_ARM_MAGIC)

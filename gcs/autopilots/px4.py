@@ -1,0 +1,57 @@
+"""PX4, as the ground controller sets it up and flies it (PX4-Autopilot main 02e73e3b6f).
+
+* Mode: OFFBOARD, main mode 6, by DO_SET_MODE(custom flag, 6, 0) (``Commander::handle_command``;
+  ``px4_custom_mode.h``); a HEARTBEAT says ``6 << 16``.
+* The offboard signal first: OFFBOARD is refused armed, and arming in OFFBOARD is refused ("No
+  offboard signal", ``modeCheck.cpp``), unless setpoints came within COM_OF_LOSS_T
+  (``offboardCheck.cpp``). PX4's docs ask for a stream of at least 2 Hz for a second before the
+  switch (``docs/en/flight_modes/offboard.md``); :mod:`gcs.setup` streams from before the mode
+  command to the flight.
+* type_mask 7 (body rates ignored): with rates in the message PX4 publishes them as a rate setpoint
+  beside its attitude controller's own (``MavlinkReceiver::handle_message_set_attitude_target``), and
+  the MAVLink rates then act for a sample at a time; measured on the firmware: a level attitude
+  with a 1 rad/s roll rate holds the quad about 3 degrees off level (docs/autopilot_profiles.md).
+  Only the yaw rate would be used as feed-forward anyway.
+* The thrust is the collective, normalised: ``thrust_body[2] = -thrust``; PX4 applies its own
+  THR_MDL_FAC motor curve.
+* COM_OF_LOSS_T (default 1 s) is read: after it, with no RC, PX4 leaves OFFBOARD for its
+  NAV_RCL_ACT (Return by default) and comes back to OFFBOARD once setpoints resume (measured).
+* There is no GUID_OPTIONS or angle boost to set: PX4 answers unknown names with PARAM_ERROR.
+* Arming refusals are TEMPORARILY_REJECTED; disarm in the air needs the force magic (``Commander::disarm``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+from protocol.mavlink_link import ALL_RATES, PX4_OFFBOARD, px4_main_mode
+
+from ..vehicles import VehicleLinks, VehicleTelemetry
+from .base import Autopilot
+
+log = logging.getLogger("gcs")
+
+OFFBOARD_LOSS_DEFAULT_S = 1.0
+
+
+class PX4(Autopilot):
+    name = "PX4"
+    type_mask = ALL_RATES
+    stream_before_arming = True
+
+    def configure(self, links: VehicleLinks, vid: int) -> None:
+        loss = links.read_param(vid, "COM_OF_LOSS_T")
+        if loss is None:
+            log.warning("vehicle %d: COM_OF_LOSS_T not read; assuming PX4's default %g s", vid, OFFBOARD_LOSS_DEFAULT_S)
+            loss = OFFBOARD_LOSS_DEFAULT_S
+        action = links.read_param(vid, "NAV_RCL_ACT")
+        self.setpoint_timeout_s = float(loss)
+        self.failsafe = (f"after {loss:g} s without setpoints: leaves OFFBOARD for its failsafe mode "
+                         f"(NAV_RCL_ACT {'?' if action is None else int(action)}: 2 = Return), back once they resume")
+        self.settings = {"COM_OF_LOSS_T": float(loss), "NAV_RCL_ACT": action}
+
+    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
+        self.set_mode(links, vid, "OFFBOARD", PX4_OFFBOARD, 0)
+
+    def in_flying_mode(self, v: VehicleTelemetry) -> bool:
+        return px4_main_mode(v.custom_mode) == PX4_OFFBOARD

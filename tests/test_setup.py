@@ -1,0 +1,224 @@
+"""The ground controller's set-up sequence (gcs.setup, gcs.autopilots) against scripted vehicles.
+
+Each fake vehicle is a UDP socket on 127.0.0.1 answering as the real autopilot does where these
+tests look (ArduPilot: GCS_MAVLINK::handle_param_set echoes, an unknown name gets no answer; PX4:
+PARAM_ERROR for unknown names, Commander::handle_command's double ACK of DO_SET_MODE and arming
+refused without the offboard signal, modeCheck.cpp), with a switch per refusal. The plant's own
+profiles are flown through the same sequence in tests/test_sitl.py and test_autopilot_flight.py.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from gcs import autopilots
+from gcs.setup import PRESTREAM_S, disarm_all, set_up
+from gcs.vehicles import VehicleError, VehicleLinks
+from protocol.mavlink_link import (
+    ALL_RATES, FORCE_ARM_MAGIC, GUIDED_NOGPS, PX4_OFFBOARD, UdpEndpoint, mavlink, px4_custom_mode,
+)
+
+
+class FakeVehicle(threading.Thread):
+    """One vehicle: HEARTBEAT at 5 Hz, ATTITUDE_QUATERNION once asked, the answers the tests need."""
+
+    def __init__(self, system_id: int, autopilot: int, gcs_address, **behaviour):
+        super().__init__(daemon=True)
+        self.endpoint = UdpEndpoint(("127.0.0.1", 0), system_id, 1)
+        self.system_id, self.autopilot, self.gcs = system_id, autopilot, gcs_address
+        self.params = ({"GUID_OPTIONS": 1.0, "ATC_ANGLE_BOOST": 1.0, "GUID_TIMEOUT": 3.0}
+                       if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else {"COM_OF_LOSS_T": 1.0})
+        self.behaviour = behaviour
+        self.armed, self.mode, self.log = False, 0, []
+        self.last_setpoint_s = -1e9
+        self.type_masks = set()
+        self.arm_refusals = behaviour.get("arm_refusals", 0)
+        self.stop_event = threading.Event()
+
+    def run(self):
+        next_hb = 0.0
+        while not self.stop_event.is_set():
+            if time.monotonic() >= next_hb:
+                next_hb = time.monotonic() + 0.2
+                base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+                self.endpoint.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base,
+                                                                     self.mode, 4, 3), self.gcs)
+            for rx in self.endpoint.receive():
+                self._handle(rx.message)
+            time.sleep(0.001)
+
+    def _reply(self, msg):
+        self.endpoint.send(msg, self.gcs)
+
+    def _ack(self, command, result):
+        self._reply(mavlink.MAVLink_command_ack_message(command, result))
+
+    def _handle(self, msg):
+        kind = msg.get_type()
+        px4 = self.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        if kind == "SET_ATTITUDE_TARGET":
+            self.last_setpoint_s = time.monotonic()
+            self.type_masks.add(msg.type_mask)
+            self.log.append("setpoint")
+        elif kind == "PARAM_REQUEST_READ":
+            name = msg.param_id
+            if name in self.params:
+                self._reply(mavlink.MAVLink_param_value_message(name.encode(), self.params[name], 9, len(self.params), 0))
+            elif px4:
+                self._reply(mavlink.MAVLink_param_error_message(self.system_id, 1, name.encode(), -1,
+                                                                mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
+        elif kind == "PARAM_SET":
+            name = msg.param_id
+            self.log.append(f"set {name}={msg.param_value:g}")
+            if name in self.behaviour.get("refuse_params", ()):
+                return  # ArduPilot's answer to a parameter it will not set: none
+            if name in self.params:
+                self.params[name] = msg.param_value
+                self._reply(mavlink.MAVLink_param_value_message(name.encode(), msg.param_value, 9, len(self.params), 0))
+        elif kind == "COMMAND_LONG":
+            self._command(msg, px4)
+
+    def _command(self, msg, px4):
+        c = msg.command
+        if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+            self._reply(mavlink.MAVLink_attitude_quaternion_message(1, 1, 0, 0, 0, 0, 0, 0))
+        elif c == mavlink.MAV_CMD_DO_SET_MODE:
+            self.log.append("mode")
+            if px4:
+                self._ack(c, mavlink.MAV_RESULT_ACCEPTED)  # the MAVLink receiver, at once
+                if int(msg.param2) != PX4_OFFBOARD:
+                    return self._ack(c, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+                self.mode = px4_custom_mode(PX4_OFFBOARD)
+                return self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+            if self.behaviour.get("refuse_mode"):
+                return self._ack(c, mavlink.MAV_RESULT_FAILED)
+            self.mode = int(msg.param2)
+            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+        elif c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if msg.param1 == 0.0:
+                self.log.append("disarm" + (" forced" if msg.param2 == FORCE_ARM_MAGIC else ""))
+                if self.armed and self.behaviour.get("airborne") and msg.param2 != FORCE_ARM_MAGIC:
+                    return self._ack(c, mavlink.MAV_RESULT_FAILED)
+                self.armed = False
+                return self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+            self.log.append("arm")
+            no_signal = px4 and time.monotonic() - self.last_setpoint_s > 1.0
+            if no_signal or self.arm_refusals > 0:
+                self.arm_refusals -= 1
+                self._reply(mavlink.MAVLink_statustext_message(3, b"Arm: Gyros inconsistent" if not px4 else
+                                                               b"Arming denied: No offboard signal"))
+                return self._ack(c, mavlink.MAV_RESULT_TEMPORARILY_REJECTED if px4 else mavlink.MAV_RESULT_FAILED)
+            self.armed = True
+            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+
+    def stop(self):
+        self.stop_event.set()
+        self.join(2)
+        self.endpoint.close()
+
+
+@pytest.fixture
+def fleet():
+    """A function making links and fake vehicles: fleet([(id, autopilot, behaviour), ...])."""
+    made = []
+
+    def make(specs):
+        links = VehicleLinks([s[0] for s in specs], ("127.0.0.1", 0))
+        vehicles = [FakeVehicle(vid, ap, links.endpoint.address, **beh) for vid, ap, beh in specs]
+        for v in vehicles:
+            v.start()
+        made.append((links, vehicles))
+        deadline = time.monotonic() + 5
+        while links.missing_heartbeats() and time.monotonic() < deadline:
+            links.service()
+            time.sleep(0.01)
+        return links, vehicles
+
+    yield make
+    for links, vehicles in made:
+        for v in vehicles:
+            v.stop()
+        links.close()
+
+
+AP, PX = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4
+
+
+def test_ardupilot_set_up_reads_modifies_and_writes_guid_options_and_turns_angle_boost_off(fleet):
+    links, (v1,) = fleet([(1, AP, {})])
+    found = set_up(links, ["ardupilot"], 50.0, arm_timeout_s=5)
+    assert isinstance(found[1], autopilots.ArduPilot)
+    assert v1.params["GUID_OPTIONS"] == 1 | 8  # the user's bit 0 kept
+    assert v1.params["ATC_ANGLE_BOOST"] == 0
+    assert found[1].setpoint_timeout_s == 3.0
+    assert v1.mode == GUIDED_NOGPS and v1.armed
+
+
+def test_guid_options_not_confirmed_is_fatal_and_nobody_arms(fleet):
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"refuse_params": ("GUID_OPTIONS",)})])
+    with pytest.raises(VehicleError, match="vehicle 2: could not set GUID_OPTIONS = 9.*climb rate"):
+        set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
+    assert not v1.armed and not v2.armed and "arm" not in v1.log + v2.log
+
+
+def test_mode_refused_names_the_vehicle_and_nobody_arms(fleet):
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"refuse_mode": True})])
+    with pytest.raises(VehicleError, match="vehicle 2 refused to enter GUIDED_NOGPS: failed"):
+        set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
+    assert not v1.armed and not v2.armed
+
+
+def test_arming_refused_for_a_while_is_retried_all_or_none(fleet):
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"arm_refusals": 2})])
+    set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=10)
+    assert v1.armed and v2.armed
+    # vehicle 1 armed on each try and was disarmed again while vehicle 2 still refused
+    assert v1.log.count("arm") == 3 and v1.log.count("disarm") == 2
+
+
+def test_arming_refused_to_the_end_is_an_error_with_the_reason_and_nobody_armed(fleet):
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"arm_refusals": 100})])
+    with pytest.raises(VehicleError, match=r"vehicle 2 refused to arm: failed \(Arm: Gyros inconsistent\).*no vehicle is armed"):
+        set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=2.5)
+    assert not v1.armed and not v2.armed
+
+
+def test_px4_streams_before_offboard_and_arming_and_ignores_body_rates(fleet):
+    links, (v1,) = fleet([(1, PX, {})])
+    started = time.monotonic()
+    found = set_up(links, ["px4"], 50.0, arm_timeout_s=5)
+    assert isinstance(found[1], autopilots.PX4) and found[1].setpoint_timeout_s == 1.0
+    first_mode = v1.log.index("mode")
+    assert v1.log[:first_mode].count("setpoint") >= 2 * PRESTREAM_S * 10  # >= 10 Hz for PRESTREAM_S before
+    assert v1.mode == px4_custom_mode(PX4_OFFBOARD) and v1.armed
+    assert v1.type_masks == {ALL_RATES}
+    assert not any(entry.startswith("set ") for entry in v1.log)  # no GUID_OPTIONS or boost on PX4
+    assert time.monotonic() - started < PRESTREAM_S + 3
+    links.keepalive = None
+
+
+def test_px4_armed_without_a_prior_stream_is_refused_with_its_reason(fleet, monkeypatch):
+    monkeypatch.setattr(autopilots.PX4, "stream_before_arming", False)
+    links, (v1,) = fleet([(1, PX, {})])
+    with pytest.raises(VehicleError, match=r"vehicle 1 refused to arm: temporarily rejected \(Arming denied: No offboard signal\)"):
+        set_up(links, ["px4"], 50.0, arm_timeout_s=1.5)
+    assert not v1.armed
+
+
+def test_declared_profile_must_match_the_heartbeat(fleet):
+    links, (v1,) = fleet([(1, PX, {})])
+    with pytest.raises(VehicleError, match="vehicle 1 is declared 'ardupilot'.*HEARTBEAT says PX4"):
+        set_up(links, ["ardupilot"], 50.0, arm_timeout_s=5)
+    assert not v1.armed and v1.log == []
+
+
+def test_a_disarm_refused_in_the_air_is_forced(fleet):
+    links, (v1, v2) = fleet([(1, AP, {"airborne": True}), (2, AP, {})])
+    set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
+    assert disarm_all(links, [1, 2]) == [1]
+    assert not v1.armed and not v2.armed
+    assert v1.log[-2:] == ["disarm", "disarm forced"] and v2.log[-1] == "disarm"
