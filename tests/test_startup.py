@@ -50,6 +50,8 @@ class FakeLinks:
     vehicles: dict = field(default_factory=lambda: {v: FakeVehicle() for v in (1, 2, 3)})
     endpoint: FakeEndpoint = field(default_factory=FakeEndpoint)
     reference: object = field(default_factory=lambda: SimpleNamespace(observe=lambda: None))
+    unknown_systems: set = field(default_factory=set)  # nobody else on the network
+    streams_asked: int = 0
 
     def service(self) -> int:
         if self.heard:
@@ -62,6 +64,9 @@ class FakeLinks:
 
     def request_timesync(self, system_ids) -> None:
         pass
+
+    def ask_streams(self, system_id, rates_hz) -> None:
+        self.streams_asked += 1
 
     def unsynced(self) -> list[int]:
         return []  # clocks are not what these tests are about (tests/test_clocks.py)
