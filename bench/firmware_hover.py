@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from gcs.demo import stop_plant
 from protocol import zenoh_link
 from protocol.mavlink_link import UdpEndpoint, command_long, gcs_heartbeat, mavlink
 from protocol.system import load_system
@@ -148,13 +149,7 @@ def fly_hover(firmware: str | None, *, emulated: str | None = None, hover_s: flo
             script.answer(sample)
         flight_wall = time.monotonic() - flight_started_wall if flight_started_wall else 0.0
     finally:
-        if plant.poll() is None:
-            plant.send_signal(signal.SIGINT)
-            try:
-                plant.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                plant.kill()
-                plant.wait()
+        stop_plant(plant, timeout_s=30)
         states.close()
         session.close()
         gs.close()

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import shutil
-import signal
 import subprocess
 import tempfile
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import UdpEndpoint, command_long, gcs_heartbeat, mavlink
-from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4
+from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4, stop
 
 COPTER_PARM = SHARED / "ardupilot" / "copter.parm"
 
@@ -147,16 +146,6 @@ def _fly_steps(client: Client, hover_thrust: float, climb_thrust: float, climb_s
     fly(hold_s, 0.0, YAW_STEP_DEG, hover_thrust, "yaw")
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def ardupilot_steps(binary: Path = ARDUCOPTER, defaults: Path = COPTER_PARM, speedup: float = 1.0,
                     timeout_s: float = 180.0) -> Recording:
     """ArduCopter SITL, ``--model quad`` with ``copter.parm``, in GUIDED_NOGPS with GUID_OPTIONS 0
@@ -190,7 +179,7 @@ def ardupilot_steps(binary: Path = ARDUCOPTER, defaults: Path = COPTER_PARM, spe
         _fly_steps(client, hover_thrust=0.5, climb_thrust=0.75, climb_s=5.0, record=record)
     finally:
         client.close()
-        _stop(proc)
+        stop([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -229,7 +218,7 @@ def px4_steps(px4_dir: Path = PX4_DIR, hover_thrust: float = 0.49, timeout_s: fl
         _fly_steps(client, hover_thrust=hover_thrust, climb_thrust=0.6, climb_s=2.0, record=record)
     finally:
         client.close()
-        _stop(proc)
+        stop([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -338,7 +327,7 @@ def ardupilot_json_steps(vehicle, defaults: list[Path], binary: Path = ARDUCOPTE
         thread.join(timeout=5)
         client.close()
         link.close()
-        _stop(proc)
+        stop([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -410,7 +399,7 @@ def px4_mavlink_steps(vehicle, airframe_text: str, px4_dir: Path = PX4_DIR, time
         thread.join(timeout=10)
         client.close()
         link.close()
-        _stop(proc)
+        stop([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 

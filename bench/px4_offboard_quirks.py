@@ -24,15 +24,15 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.mavlink_link import gcs_heartbeat, mavlink
-from sitl_plant.firmware.processes import PX4_DIR, start_px4
+from protocol.mavlink_link import PX4_OFFBOARD, gcs_heartbeat, mavlink, px4_custom_mode
+from sitl_plant.firmware.processes import PX4_DIR, start_px4, stop
 
-from .firmware_steps import Client, Recording, _stop, quaternion_from_euler
+from .firmware_steps import Client, Recording, quaternion_from_euler
 from .profile_steps import PX4_SIH_QUAD, FreeFlight
 
 HOVER = 0.49
 ROLL_RATE = 1.0  # rad/s, sent with a level attitude
-OFFBOARD_MODE = 6 << 16
+OFFBOARD_MODE = px4_custom_mode(PX4_OFFBOARD)
 LEVEL = quaternion_from_euler(0.0, 0.0, 0.0)
 
 
@@ -121,7 +121,7 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
             time.sleep(0.0005)
     finally:
         client.close()
-        _stop(proc)
+        stop([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     failsafe = next((t for t, text in texts if t > STREAM_STOP_S and text.startswith("Failsafe activated")), None)
     return {**_summary(roll_t, roll, modes, STREAM_STOP_S, STREAM_RESUME_S), "heartbeat_period_s": 1.0,

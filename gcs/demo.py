@@ -76,7 +76,7 @@ def run_demo(config: DemoConfig) -> dict:
                 try:
                     result = station.fly(plant_gone=lambda: _exit_reason(plant, out / "plant.log"))
                 finally:
-                    _stop(plant)
+                    stop_plant(plant)
     plant_stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
     summary = summarize(config, result, plant_stats)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -99,11 +99,12 @@ def _exit_reason(plant: subprocess.Popen, log_path: Path) -> str | None:
     return f"sitl-plant exited with code {code}" + (f" ({lines[-1].strip()})" if lines else "") + f", see {log_path}"
 
 
-def _stop(plant: subprocess.Popen) -> None:
+def stop_plant(plant: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """SIGINT (the plant writes its stats and closes its sockets on it), SIGKILL after ``timeout_s``."""
     if plant.poll() is None:
         plant.send_signal(signal.SIGINT)
         try:
-            plant.wait(timeout=10)
+            plant.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             plant.kill()
             plant.wait()

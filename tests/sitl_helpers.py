@@ -14,6 +14,7 @@ from pathlib import Path
 
 import zenoh
 
+from gcs.demo import stop_plant
 from gcs.vehicles import VehicleLinks
 from protocol import zenoh_link
 
@@ -76,13 +77,7 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3):
         _wait_until_ready(plant)
         yield plant
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_plant(proc, timeout_s=15)
 
 
 def _wait_until_ready(plant: Plant) -> None:

@@ -49,7 +49,10 @@ import struct
 import numpy as np
 
 from protocol.geometry import quaternion_to_rotation
-from protocol.mavlink_link import ALL_RATES, FORCE_ARM_MAGIC, IGNORE_ATTITUDE, IGNORE_THROTTLE, mavlink, statustext_chunks
+from protocol.mavlink_link import (
+    ALL_RATES, FORCE_ARM_MAGIC, IGNORE_ATTITUDE, IGNORE_THROTTLE, PX4_MAIN_MODES, mavlink, px4_custom_mode,
+    px4_main_mode, statustext_chunks,
+)
 
 from . import px4_kernel as k
 from .base import (
@@ -59,8 +62,9 @@ from .base import (
 from ..clock import BootClock
 from ..motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces
 
-# px4_custom_mode.h
-MANUAL, ALTCTL, POSCTL, AUTO, ACRO, OFFBOARD, STABILIZED = 1, 2, 3, 4, 5, 6, 7
+# px4_custom_mode.h: the main modes are protocol's (the ground controller uses them too)
+MANUAL, ALTCTL, POSCTL, AUTO, ACRO, OFFBOARD, STABILIZED = (
+    PX4_MAIN_MODES[m] for m in ("MANUAL", "ALTCTL", "POSCTL", "AUTO", "ACRO", "OFFBOARD", "STABILIZED"))
 AUTO_LOITER, AUTO_RTL, AUTO_LAND, AUTO_TAKEOFF, AUTO_MISSION = 3, 5, 6, 2, 4
 MAIN_MODES = {MANUAL: "Manual", ALTCTL: "Altitude", POSCTL: "Position", AUTO: "Auto", ACRO: "Acro",
               OFFBOARD: "Offboard", STABILIZED: "Stabilized"}
@@ -93,8 +97,7 @@ PARAM_ERROR_TYPE_UNSUPPORTED, PARAM_ERROR_TYPE_MISMATCH = 6, 7
 PX4_KM = 0.05  # CA_ROTORi_KM default magnitude: the allocator's yaw per thrust (it normalises it away)
 
 
-def custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
+custom_mode = px4_custom_mode
 
 
 def mix_matrices(positions: np.ndarray, km: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,7 +265,7 @@ class PX4Vehicle(Autopilot):
         elif kind == "COMMAND_LONG":
             self._command(msg, now_s, reply)
         elif kind == "SET_MODE":
-            result, text = self._set_mode(int(msg.base_mode), (int(msg.custom_mode) >> 16) & 0xFF,
+            result, text = self._set_mode(int(msg.base_mode), px4_main_mode(msg.custom_mode),
                                           (int(msg.custom_mode) >> 24) & 0xFF, now_s, msg.get_srcComponent())
             if text:
                 self._say(reply, now_s, mavlink.MAV_SEVERITY_CRITICAL, text)
