@@ -30,6 +30,7 @@ import numpy as np
 
 from protocol import zenoh_link
 from protocol.errors import StateError
+from protocol.geometry import so3_exp
 from protocol.mavlink_link import TlogWriter
 from protocol.state import SystemState
 from protocol.system import System, allocation_rank, normalized_from_thrust
@@ -298,6 +299,9 @@ class FlightLoop:
         self.vehicles = [links.vehicles[v] for v in self.ids]
         self.autopilots = autopilots or {}
         self.type_masks = np.array([self.autopilots[v].type_mask if v in self.autopilots else 0 for v in self.ids])
+        self.attitude_lead_s = np.array([self.autopilots[v].attitude_lead_s if v in self.autopilots else (0.0,) * 3
+                                         for v in self.ids])
+        self.leading = bool(self.attitude_lead_s.any())
         self.period = 1.0 / config.control_rate_hz
         self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
@@ -680,7 +684,10 @@ class FlightLoop:
             self.links.request_timesync(send)
         if self.links.keepalive is not None:
             self.links.keepalive = None  # the set-up's stream (PX4) ends with the flight's first setpoints
-        self.links.send_attitude_targets(send, state_ms, cmd.attitude[idx], cmd.body_rate[idx],
+        attitude = cmd.attitude[idx]
+        if self.leading:  # ahead by each autopilot's lag, for those that read no rate feed-forward
+            attitude = attitude @ so3_exp(cmd.body_rate[idx] * self.attitude_lead_s[idx])
+        self.links.send_attitude_targets(send, state_ms, attitude, cmd.body_rate[idx],
                                          normalized_from_thrust(self.system, cmd.thrust)[idx], self.type_masks[idx])
         self.compute.append((time.perf_counter_ns() - started) / 1e6)
         self.last_cycle_ms = state_ms

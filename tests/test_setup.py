@@ -222,3 +222,12 @@ def test_a_disarm_refused_in_the_air_is_forced(fleet):
     assert disarm_all(links, [1, 2]) == [1]
     assert not v1.armed and not v2.armed
     assert v1.log[-2:] == ["disarm", "disarm forced"] and v2.log[-1] == "disarm"
+
+
+def test_a_vehicle_declared_ideal_is_flown_as_its_heartbeat_says(fleet):
+    """`ideal` is our emulation, not a real autopilot: `gcs demo --firmware px4` on lee2014, or real
+    vehicles under a description that does not say, are set up as what they are."""
+    links, (v1,) = fleet([(1, PX, {})])
+    found = set_up(links, ["ideal"], 50.0, arm_timeout_s=5)
+    assert isinstance(found[1], autopilots.PX4) and v1.armed
+    links.keepalive = None

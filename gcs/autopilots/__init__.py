@@ -4,8 +4,10 @@ autopilot-specific steps, the SET_ATTITUDE_TARGET fields it reads, how it disarm
 failsafe does. The sequence itself is :mod:`gcs.setup`.
 
 The vehicle's HEARTBEAT says which autopilot it is (``autopilot``: ArduPilot 3, PX4 12); the
-system description's ``autopilot`` per vehicle says which it is meant to be, and the two must agree
-(``ideal``, our emulation, speaks ArduPilot's MAVLink).
+system description's ``autopilot`` per vehicle says which it is meant to be, and the two must agree.
+``ideal`` (the default, our own emulation, which speaks ArduPilot's MAVLink) is no real autopilot
+and claims nothing: a vehicle declared so is flown as its HEARTBEAT says (``gcs demo --firmware px4``
+on ``lee2014``, or real vehicles flown with a description that does not say).
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from .base import Autopilot
 from .px4 import PX4
 
 BY_HEARTBEAT = {mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: ArduPilot, mavlink.MAV_AUTOPILOT_PX4: PX4}
-# The system description's profiles (protocol.system.AUTOPILOTS) and the HEARTBEAT each must send.
-DECLARED = {"ideal": ArduPilot, "ardupilot": ArduPilot, "px4": PX4}
+# The system description's profiles that name a real autopilot, and the HEARTBEAT each must send.
+DECLARED = {"ardupilot": ArduPilot, "px4": PX4}
 
 
 def for_vehicle(system_id: int, heartbeat_autopilot: int, declared: str) -> Autopilot:

@@ -27,6 +27,9 @@ class Autopilot:
     setpoint_timeout_s: float = 1.0
     failsafe: str = ""
     settings: dict = field(default_factory=dict)  # parameter -> value read or set, for the run's summary
+    # Seconds per body axis by which the attitude sent leads the one commanded, rotated ahead by the
+    # commanded body rate (see gcs.autopilots.px4): for an autopilot that reads no rate feed-forward.
+    attitude_lead_s: tuple = (0.0, 0.0, 0.0)
 
     def configure(self, links: VehicleLinks, vid: int) -> None:
         """Read, set and verify the parameters the flight depends on; VehicleError if one cannot be."""

@@ -12,6 +12,12 @@
   the MAVLink rates then act for a sample at a time; measured on the firmware: a level attitude
   with a 1 rad/s roll rate holds the quad about 3 degrees off level (docs/autopilot_profiles.md).
   Only the yaw rate would be used as feed-forward anyway.
+* The rate feed-forward that type_mask 7 drops is put back as a lead: PX4's attitude loop is a
+  P law, rate setpoint = MC_*_P times the attitude error (``AttitudeControl::update``; yaw's
+  gain is MC_YAW_P over MC_YAW_WEIGHT, and the weight scales yaw's error back down), so a
+  target that moves at body rate w is followed 1/P s behind (0.25 s at PX4's default 4). Sent
+  rotated ahead by w / P, it makes the error's steady part w / P and the rate setpoint w: the
+  feed-forward, through the attitude field alone. The gains are read from the vehicle.
 * The thrust is the collective, normalised: ``thrust_body[2] = -thrust``; PX4 applies its own
   THR_MDL_FAC motor curve.
 * COM_OF_LOSS_T (default 1 s) is read: after it, with no RC, PX4 leaves OFFBOARD for its
@@ -48,7 +54,14 @@ class PX4(Autopilot):
         self.setpoint_timeout_s = float(loss)
         self.failsafe = (f"after {loss:g} s without setpoints: leaves OFFBOARD for its failsafe mode "
                          f"(NAV_RCL_ACT {'?' if action is None else int(action)}: 2 = Return), back once they resume")
-        self.settings = {"COM_OF_LOSS_T": float(loss), "NAV_RCL_ACT": action}
+        gains = [links.read_param(vid, name) for name in ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P")]
+        if any(g is None or g <= 0.0 for g in gains):
+            log.warning("vehicle %d: attitude gains MC_ROLL_P/MC_PITCH_P/MC_YAW_P not read (%s): no lead, its "
+                        "attitude will follow 1/P s behind the commands", vid, gains)
+        else:
+            self.attitude_lead_s = tuple(1.0 / float(g) for g in gains)
+        self.settings = {"COM_OF_LOSS_T": float(loss), "NAV_RCL_ACT": action,
+                         "attitude_lead_s": [round(x, 4) for x in self.attitude_lead_s]}
 
     def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
         self.set_mode(links, vid, "OFFBOARD", PX4_OFFBOARD, 0)
