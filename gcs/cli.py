@@ -184,6 +184,23 @@ def _sweep(args) -> int:
     return 0
 
 
+def _as_flown(system, autopilot: str | None, firmware: str | None):
+    """The system as the demo's plant will fly it: the profiles of ``--autopilot``, and the firmware
+    of ``--firmware`` where it is ArduPilot or PX4 (one entry for all, or one per vehicle), so that
+    each vehicle is declared what its HEARTBEAT will say."""
+    profiles = list(system.autopilots)
+    for given, kinds in ((autopilot, None), (firmware, ("ardupilot", "px4"))):
+        if not given:
+            continue
+        entries = [e.split("=")[0].strip() for e in given.split(",")]
+        if len(entries) == 1:
+            entries *= system.n
+        if len(entries) != system.n:
+            raise ValueError(f"{given!r}: one entry, or one per vehicle ({system.n})")
+        profiles = [e if kinds is None or e in kinds else p for e, p in zip(entries, profiles)]
+    return system.with_autopilots(profiles)
+
+
 def _demo(args, system) -> int:
     import time
     from pathlib import Path
@@ -191,6 +208,11 @@ def _demo(args, system) -> int:
     from .demo import DemoConfig, format_summary, run_demo
 
     out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+    try:
+        system = _as_flown(system, args.autopilot, args.firmware)
+    except ValueError as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 2
     print(f"gcs demo: {system.name}, {args.duration:g} s figure-eight, "
           f"{'lockstep' if args.lockstep else 'real time'}, run folder {out}")
     from protocol.impairment import parse

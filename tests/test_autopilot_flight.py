@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
-
 from gcs.demo import DemoConfig, run_demo
 from gcs.metrics import FlightLog, tracking_errors
 from protocol.system import load_system
@@ -33,17 +31,28 @@ def test_lee2014_ardupilot_flies_the_figure_eight_within_a_centimetre_and_lands_
     assert summary["input_counters"]["forced_disarms"] == 3
 
 
-def test_a_mixed_fleet_is_set_up_each_vehicle_as_its_autopilot_and_takes_off(tmp_path):
-    """One ideal, one ArduPilot, one PX4 vehicle: each gets its own sequence (PX4: the stream first,
-    OFFBOARD; ArduPilot: GUID_OPTIONS, GUIDED_NOGPS) and all three fly the ground controller's setpoints."""
-    out = tmp_path / "mixed"
-    system = load_system("lee2014_ardupilot").with_autopilots(["ideal", "ardupilot", "px4"])
-    summary = run_demo(DemoConfig(system=system, system_name="lee2014_ardupilot", duration_s=2.0, lockstep=True,
-                                  out=out, plots=False, progress=False, initial_position=START,
-                                  plant_args=("--autopilot", "ideal,ardupilot,px4")))
-    plant = json.loads((out / "plant_stats.json").read_text())
-    assert plant["flight_started_s"] is not None, plant
-    for v in plant["vehicles"]:
-        assert v["setpoints_accepted"] > 200, v  # a second of 200 Hz setpoints, at least, flown by each
-    assert summary["setpoints_sent"] > 0
-    assert np.isfinite(summary["loop_latency_ms"]["p50"])
+def _figure_eight(tmp_path, name, system, system_name, plant_args=()):
+    out = tmp_path / name
+    summary = run_demo(DemoConfig(system=system, system_name=system_name, duration_s=20.0, lockstep=True, out=out,
+                                  plots=False, progress=False, initial_position=START, plant_args=plant_args))
+    log = FlightLog.load_npz(out / "states.npz")
+    return summary, log, tracking_errors(log, 10.0, 20.0)
+
+
+def test_lee2014_px4_flies_the_figure_eight_within_five_centimetres_and_lands_disarmed(tmp_path):
+    summary, log, errors = _figure_eight(tmp_path, "px4", load_system("lee2014_px4"), "lee2014_px4")
+    assert summary["outcome"] == "landed", summary["outcome"]
+    assert errors.payload_position_rms_m <= 0.05, errors  # the issue's floor for this profile
+    assert log.tension[log.t >= 2.0].min() > 0.0
+    assert summary["input_counters"]["forced_disarms"] == 3  # PX4: "Disarming denied: not landed"
+
+
+def test_a_mixed_fleet_flies_the_figure_eight_within_five_centimetres(tmp_path):
+    """One ideal, one ArduPilot, one PX4 vehicle, each set up as its autopilot (PX4: the stream first,
+    OFFBOARD, its attitude led; ArduPilot: GUID_OPTIONS, GUIDED_NOGPS), on lee2014_px4's gains."""
+    profiles = ("ideal", "ardupilot", "px4")
+    summary, log, errors = _figure_eight(tmp_path, "mixed", load_system("lee2014_px4").with_autopilots(profiles),
+                                         "lee2014_px4", plant_args=("--autopilot", ",".join(profiles)))
+    assert summary["outcome"] == "landed", summary["outcome"]
+    assert errors.payload_position_rms_m <= 0.05, errors
+    assert log.tension[log.t >= 2.0].min() > 0.0
