@@ -69,7 +69,8 @@ class FirmwareVehicle(Autopilot):
         self._mode = 0
         self.forwarded = 0
         self.relayed = 0
-        self.spun_up = False  # set by the fleet: every rotor past its ESC's start
+        self.spun_up = False  # set by the fleet: every rotor past its ESC's start (and the firmware's ramp done)
+        self.turning_for_s = None  # time since every rotor first passed its ESC's start, this arming
         self.outputs_armed = False  # set by the fleet: its motor outputs say it is armed
         self.heartbeat_armed = False  # what its last HEARTBEAT said
         self._parser = mavlink.MAVLink(None)
@@ -136,6 +137,9 @@ class FirmwareFleet(Fleet):
 
     kind = "firmware"
     step_period_s = 0.0  # physics time between two exchanges (0: every step)
+    # How long every rotor must have been past its ESC's start before the vehicle counts as ready to
+    # fly (the stand lets go): the firmware's own throttle ramp after that, if it has one.
+    throttle_ramp_s = 0.0
 
     def __init__(self, indices, system, path: Path, workroot: Path | None, dt: float):
         self.system = system
@@ -310,7 +314,16 @@ class FirmwareFleet(Fleet):
         rotor_forces(self.frames, self.rotor_command, self.actuator, dt, self._thrust, self._moment)
         for row, autopilot in enumerate(self.autopilots):
             f = self.frames[row]
-            autopilot.spun_up = bool(np.all(self.actuator[row, :f["rotors"]] > f["spin_min"]))
+            turning = bool(np.all(self.actuator[row, :f["rotors"]] > f["spin_min"]))
+            if not autopilot.outputs_armed:
+                autopilot.turning_for_s = None
+            elif turning and autopilot.turning_for_s is None:
+                autopilot.turning_for_s = 0.0
+            elif autopilot.turning_for_s is not None:
+                autopilot.turning_for_s += dt
+            # Not "every rotor still past it": held on the stand, the firmware's rate integrators wind up
+            # (the vehicle cannot answer them) and some rotor is soon back at its minimum for good.
+            autopilot.spun_up = autopilot.turning_for_s is not None and autopilot.turning_for_s >= self.throttle_ramp_s
         thrust[self.rows] = self._thrust
         moment[self.rows] = self._moment
 
@@ -333,6 +346,11 @@ class ArduPilotFirmwareFleet(FirmwareFleet):
     SITL adds its own sensor noise, ``SIM_*_RND``, to the state it is given)."""
 
     kind = "ardupilot"
+    # AP_MotorsMulticopter::output_logic: GROUND_IDLE brings the rotors to MOT_SPIN_MIN, then
+    # SPOOLING_UP ramps the throttle limit from 0 over MOT_SPOOL_TIME (0.5 s, the default our
+    # arducopter.parm keeps). Let go as soon as the rotors pass their start, the payload fell with
+    # 11 % of its weight carried (release_thrust_ratio 0.11) and hit the ground 1.1 s later.
+    throttle_ramp_s = 0.5
 
     def __init__(self, indices, system, path, workroot, dt, seed: int = 0):
         super().__init__(indices, system, path, workroot, dt)
