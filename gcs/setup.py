@@ -6,8 +6,9 @@ The sequence, for every vehicle, each step confirmed before the next:
 2. the streams the controller needs (SET_MESSAGE_INTERVAL, acknowledged);
 3. the autopilot's parameters read, set and verified (ArduPilot: GUID_OPTIONS, ATC_ANGLE_BOOST,
    GUID_TIMEOUT; PX4: COM_OF_LOSS_T);
-4. for an autopilot that needs it (PX4), a setpoint stream (level at the vehicle's heading, zero
-   thrust) from :data:`PRESTREAM_S` before the mode change until the flight's first setpoints;
+4. for an autopilot that needs it (PX4), a setpoint stream at the control rate (level at the
+   vehicle's heading, zero thrust) from :data:`PRESTREAM_S` before the mode change until the
+   flight's first setpoints;
 5. the flying mode (GUIDED_NOGPS / OFFBOARD), confirmed by the HEARTBEAT;
 6. arming, all vehicles at once. A refusal (pre-arm checks still failing) disarms the ones that
    armed and tries again after :data:`ARM_RETRY_S`, up to ``arm_timeout_s``; then it is an error
@@ -35,9 +36,11 @@ from .vehicles import VehicleError, VehicleLinks
 log = logging.getLogger("gcs")
 
 POSITION_RATE_HZ = 50.0
-# PX4's docs: a stream of at least 2 Hz for at least a second before OFFBOARD (offboard.md).
+# PX4's docs: a stream of at least 2 Hz for at least a second before OFFBOARD (offboard.md). It runs
+# at the control rate: what the link carries in flight anyway, and a plant in lockstep with PX4
+# firmware advances a tick per setpoint, so a slower stream would slow its clock (and the
+# HEARTBEAT that confirms the mode) as much.
 PRESTREAM_S = 1.5
-PRESTREAM_RATE_HZ = 20.0
 ARM_RETRY_S = 1.0
 
 
@@ -58,8 +61,9 @@ class PreStream:
     vehicle has, zero thrust (disarmed, or armed on the stand, it makes no lift). Runs from the links'
     service() (their ``keepalive``) until :meth:`stop`."""
 
-    def __init__(self, links: VehicleLinks, ids, type_masks):
+    def __init__(self, links: VehicleLinks, ids, type_masks, rate_hz: float):
         self.links, self.ids, self.type_masks = links, list(ids), list(type_masks)
+        self.period_s = 1.0 / rate_hz
         self.next_s = 0.0
         self.started_s = time.monotonic()
 
@@ -67,7 +71,7 @@ class PreStream:
         now = time.monotonic()
         if now < self.next_s or not self.ids:
             return
-        self.next_s = now + 1.0 / PRESTREAM_RATE_HZ
+        self.next_s = now + self.period_s
         attitudes = np.array([_level(self.links.vehicles[vid].attitude) for vid in self.ids])
         reference = self.links.reference.now_s() if self.links.reference is not None else None
         stamp_ms = int(round(reference * 1e3)) if reference is not None else 0
@@ -101,7 +105,7 @@ def set_up(links: VehicleLinks, declared, control_rate_hz: float, arm_timeout_s:
     streamed = [vid for vid in ids if found[vid].stream_before_arming]
     stream = None
     if streamed:
-        stream = PreStream(links, streamed, [found[vid].type_mask for vid in streamed])
+        stream = PreStream(links, streamed, [found[vid].type_mask for vid in streamed], control_rate_hz)
         links.keepalive = stream
         _serve(links, PRESTREAM_S)
     try:
