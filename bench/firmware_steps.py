@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import UdpEndpoint, command_long, gcs_heartbeat, mavlink
-from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4, stop
+from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4, stop as stop_processes
 
 COPTER_PARM = SHARED / "ardupilot" / "copter.parm"
 
@@ -179,7 +179,7 @@ def ardupilot_steps(binary: Path = ARDUCOPTER, defaults: Path = COPTER_PARM, spe
         _fly_steps(client, hover_thrust=0.5, climb_thrust=0.75, climb_s=5.0, record=record)
     finally:
         client.close()
-        stop([proc], timeout_s=10.0)
+        stop_processes([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -218,7 +218,7 @@ def px4_steps(px4_dir: Path = PX4_DIR, hover_thrust: float = 0.49, timeout_s: fl
         _fly_steps(client, hover_thrust=hover_thrust, climb_thrust=0.6, climb_s=2.0, record=record)
     finally:
         client.close()
-        stop([proc], timeout_s=10.0)
+        stop_processes([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -327,7 +327,7 @@ def ardupilot_json_steps(vehicle, defaults: list[Path], binary: Path = ARDUCOPTE
         thread.join(timeout=5)
         client.close()
         link.close()
-        stop([proc], timeout_s=10.0)
+        stop_processes([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 
@@ -399,7 +399,7 @@ def px4_mavlink_steps(vehicle, airframe_text: str, px4_dir: Path = PX4_DIR, time
         thread.join(timeout=10)
         client.close()
         link.close()
-        stop([proc], timeout_s=10.0)
+        stop_processes([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     return record
 

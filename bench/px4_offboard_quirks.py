@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import PX4_OFFBOARD, gcs_heartbeat, mavlink, px4_custom_mode
-from sitl_plant.firmware.processes import PX4_DIR, start_px4, stop
+from sitl_plant.firmware.processes import PX4_DIR, start_px4, stop as stop_processes
 
 from .firmware_steps import Client, Recording, quaternion_from_euler
 from .profile_steps import PX4_SIH_QUAD, FreeFlight
@@ -121,7 +121,7 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
             time.sleep(0.0005)
     finally:
         client.close()
-        stop([proc], timeout_s=10.0)
+        stop_processes([proc], timeout_s=10.0)
         shutil.rmtree(workdir, ignore_errors=True)
     failsafe = next((t for t, text in texts if t > STREAM_STOP_S and text.startswith("Failsafe activated")), None)
     return {**_summary(roll_t, roll, modes, STREAM_STOP_S, STREAM_RESUME_S), "heartbeat_period_s": 1.0,
