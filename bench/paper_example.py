@@ -4,6 +4,11 @@ Runs the figure-eight from the paper's initial conditions (plant 1 kHz,
 controller 200 Hz, zero-order hold) three times: with the derivatives of q_id
 along the closed loop (the default), along the reference only, and set to zero.
 Errors over t in [10, 20] s against the targets of the issue.
+
+Then the figure-eight over the wire in lockstep, one flight per autopilot profile (``ideal``,
+``ardupilot``, ``px4`` and a mixed fleet, ``bench.wire_flights``), one after another: a second
+table with each profile's figures beside the floor and goal of issue 11, written to
+``profiles_table.md`` and ``profiles_summary.json``, the run folders under ``wire/<profile>/``.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from bench import wire_flights
 from bench.closed_loop import paper_initial_state, simulate
 from gcs.metrics import FlightLog, tracking_errors
 from gcs.trajectory import figure_eight
@@ -58,6 +64,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("bench/results"), help="folder for the table, logs, figures")
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of flight (>= 10)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--profiles", nargs="*", default=list(wire_flights.PROFILE_KEYS),
+                        choices=wire_flights.PROFILE_KEYS,
+                        help="over-the-wire flights, about a minute each (none: the in-process table only)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     ctx = multiprocessing.get_context("spawn")
@@ -79,7 +88,33 @@ def main(argv=None) -> int:
               and any(r[k] > v for k, v in TARGETS.items())]
     if failed:
         print("the default controller misses a target (see table)")
+    if args.profiles:
+        fly_profiles(args.profiles, args.out)
     return 0
+
+
+def fly_profiles(keys, out: Path) -> list[dict]:
+    """The figure-eight over the wire in lockstep per profile, one after another (each flight is
+    a plant and a ground controller busy on the two cores); the table printed and written."""
+    rows = []
+    for key in keys:
+        p = wire_flights.profile(key)
+        print(f"over the wire, lockstep: {p.label()} ...", flush=True)
+        try:
+            r = wire_flights.fly(p, out / "wire" / key)
+        except Exception as exc:  # a flight that could not start is a row of the table, not the end of the bench
+            r = wire_flights.row(p, {"outcome": f"error ({type(exc).__name__}: {exc})"}, None)
+        print(f"  {r['outcome']}" + ("" if r["wall_s"] is None else f", {r['wall_s']:.0f} s wall"), flush=True)
+        rows.append(r)
+    table = wire_flights.format_table(rows)
+    print(f"Per profile, over the wire in lockstep from the figure-eight's start at rest "
+          f"(--initial-position 0 4.2 -0.5), errors over t in [10, 20] s:\n{table}")
+    (out / "profiles_table.md").write_text(table + "\n")
+    (out / "profiles_summary.json").write_text(json.dumps(rows, indent=2))
+    missed = [r["profile"] for r in rows if not r["meets_floor"]]
+    if missed:
+        print(f"not within the issue's floor (landed, RMS at most the floor, tensions positive): {', '.join(missed)}")
+    return rows
 
 
 if __name__ == "__main__":
