@@ -23,6 +23,7 @@ bench: $(STAMP)
 	$(PY) -m bench.firmware_physics_steps
 	$(PY) -m bench.realtime
 	$(PY) -m bench.paper_example --out bench/results
+	$(PY) -m bench.profile_figures --runs bench/results/wire
 
 # The main job: start sitl-plant, fly the paper's figure-eight in real time, write runs/<date-time>/.
 demo: $(STAMP)
