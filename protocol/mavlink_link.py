@@ -3,6 +3,8 @@
 Uses pymavlink's generated ArduPilot dialect (a superset of common) directly,
 not ``mavutil``: one encoder per endpoint, and every datagram parsed on its own,
 so a malformed datagram is counted and dropped without corrupting the next.
+Byte streams (TCP, serial: :mod:`.mavlink_connections`) go through :class:`StreamDecoder`,
+which counts and drops what is not a frame the same way.
 """
 
 from __future__ import annotations
@@ -75,6 +77,16 @@ class EndpointCounters:
     send_errors: int = 0
 
 
+@dataclass
+class StreamCounters(EndpointCounters):
+    """A byte stream's counters: ``datagrams`` counts reads, ``bad_datagrams`` runs of bytes that were
+    no valid frame (dropped), ``bad_bytes`` their bytes; ``connects``/``disconnects`` the peer's."""
+
+    bad_bytes: int = 0
+    connects: int = 0
+    disconnects: int = 0
+
+
 class PortInUseError(OSError):
     """A UDP endpoint could not bind its address; the message names it."""
 
@@ -98,8 +110,7 @@ class UdpEndpoint:
                                  "(another ground station or vehicle on that port?)") from exc
         self.sock.setblocking(False)
         self.encoder = new_encoder(system_id, component_id)
-        self._parser = mavlink.MAVLink(None)
-        self._parser.robust_parsing = True
+        self._parser = new_parser()
         self.counters = EndpointCounters()
         self.tlog = tlog
 
@@ -123,24 +134,15 @@ class UdpEndpoint:
             self.tlog.write(data)
         return data
 
+    # Replies go to an address learned from the vehicle's packets (a UDP socket serves many vehicles).
+    learns_peers = True
+
+    def filenos(self) -> list[int]:
+        return [self.sock.fileno()]
+
     def decode(self, data: bytes, address, arrival_ns: int) -> list[ReceivedMessage]:
         """Decode one datagram; invalid content is counted and yields nothing."""
-        self.counters.datagrams += 1
-        parser = self._parser
-        parser.buf = bytearray()
-        parser.buf_index = 0
-        try:
-            decoded = parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed input even in robust mode
-            decoded = []
-        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
-        if not good:
-            self.counters.bad_datagrams += 1
-            return []
-        self.counters.messages += len(good)
-        if self.tlog is not None:
-            self.tlog.write(data)
-        return [ReceivedMessage(m, address, arrival_ns, bytes(m.get_msgbuf())) for m in good]
+        return decode_datagram(self._parser, self.counters, self.tlog, data, address, arrival_ns)
 
     def receive(self) -> list[ReceivedMessage]:
         out = []
@@ -155,6 +157,112 @@ class UdpEndpoint:
 
     def close(self) -> None:
         self.sock.close()
+
+
+def new_parser() -> mavlink.MAVLink:
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    return parser
+
+
+def decode_datagram(parser: mavlink.MAVLink, counters: EndpointCounters, tlog: "TlogWriter | None", data: bytes,
+                    address, arrival_ns: int) -> list[ReceivedMessage]:
+    """Decode one datagram on its own (the parser's buffer emptied first); a datagram without a valid
+    packet is counted in ``counters.bad_datagrams`` and yields nothing."""
+    counters.datagrams += 1
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    try:
+        decoded = parser.parse_buffer(data) or []
+    except Exception:  # pymavlink raises on some malformed input even in robust mode
+        decoded = []
+    good = [m for m in decoded if m.get_type() != "BAD_DATA"]
+    if not good:
+        counters.bad_datagrams += 1
+        return []
+    counters.messages += len(good)
+    if tlog is not None:
+        tlog.write(data)
+    return [ReceivedMessage(m, address, arrival_ns, bytes(m.get_msgbuf())) for m in good]
+
+
+_V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+
+
+class StreamDecoder:
+    """MAVLink frames out of a byte stream (TCP, serial), where a frame may span reads.
+
+    Framed here rather than by ``MAVLink.parse_buffer``: on a frame that fails its CRC, pymavlink's
+    robust parsing drops the whole length the bad header claims (up to 280 bytes, good frames behind
+    it included); this drops one byte and looks for the next start marker, as a receiver must on a
+    noisy radio. Each frame is checked by ``MAVLink.decode`` (length, CRC with the message's
+    crc_extra). A frame of a message this dialect does not know cannot be checked (pymavlink returns
+    it undecoded, CRC unread) and counts as bad like any other byte that is no frame. Counts go into
+    a :class:`StreamCounters`; good frames into the tlog.
+    """
+
+    def __init__(self, counters: StreamCounters, tlog: "TlogWriter | None" = None):
+        self.counters = counters
+        self.tlog = tlog
+        self._parser = new_parser()
+        self._buf = bytearray()
+        self._in_junk = False
+
+    def reset(self) -> None:
+        """Forget a partial frame (the stream was reconnected: its rest will not come)."""
+        self._buf.clear()
+        self._in_junk = False
+
+    def _junk(self, count: int) -> None:
+        self.counters.bad_bytes += count
+        if not self._in_junk:
+            self.counters.bad_datagrams += 1
+            self._in_junk = True
+
+    def feed(self, data: bytes, address, arrival_ns: int) -> list[ReceivedMessage]:
+        self.counters.datagrams += 1
+        buf = self._buf
+        buf += data
+        good, i, n = [], 0, len(buf)
+        while i < n:
+            marker = buf[i]
+            if marker != _V2 and marker != _V1:
+                ends = [j for j in (buf.find(_V2, i), buf.find(_V1, i)) if j >= 0]
+                j = min(ends) if ends else n
+                self._junk(j - i)
+                i = j
+                continue
+            if n - i < 3:
+                break  # the length (and MAVLink 2's flags) not in yet
+            if marker == _V2:
+                flags = buf[i + 2]
+                if flags & ~_SIGNED:  # an incompatibility flag nobody defines: not a frame
+                    self._junk(1)
+                    i += 1
+                    continue
+                length = buf[i + 1] + mavlink.HEADER_LEN_V2 + 2 + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags & _SIGNED else 0)
+            else:
+                length = buf[i + 1] + mavlink.HEADER_LEN_V1 + 2
+            if n - i < length:
+                break  # the rest of the frame comes with a later read
+            try:
+                msg = self._parser.decode(bytearray(buf[i:i + length]))
+            except Exception:  # MAVError (CRC, length) or anything else pymavlink raises on bad input
+                msg = None
+            if msg is None or isinstance(msg, (mavlink.MAVLink_bad_data, mavlink.MAVLink_unknown)):
+                self._junk(1)
+                i += 1
+                continue
+            self._in_junk = False
+            good.append((msg, bytes(buf[i:i + length])))
+            i += length
+        del buf[:i]
+        self.counters.messages += len(good)
+        if self.tlog is not None:
+            for _, frame in good:
+                self.tlog.write(frame)
+        return [ReceivedMessage(msg, address, arrival_ns, frame) for msg, frame in good]
 
 
 _TLOG_STAMP = struct.Struct(">Q")
