@@ -12,7 +12,11 @@ A description is one TOML file (see ``protocol/systems/lee2014.toml``)::
                          max_thrust_n, max_moment_nm, thrust_expo, yaw_reference,
                          autopilot ("ideal" | "ardupilot" | "px4"),
                          [airframe] (rotors, protocol.airframe.Airframe: for ardupilot and px4),
-                         [ardupilot], [px4] (that autopilot's parameters, by their real names)
+                         [ardupilot], [px4] (that autopilot's parameters, by their real names),
+                         connection (the ground station's link to it, in pymavlink's syntax:
+                         "udpin:HOST:PORT", "udpout:HOST:PORT", "tcp:HOST:PORT", "tcpin:HOST:PORT",
+                         "serial:DEVICE:BAUD"; see protocol.mavlink_connections; without it the
+                         vehicle is on the ground station's --bind socket)
 
 Arrays are stacked with vehicles on the leading axis. All units SI; frames as in
 README.md (world NED, body FRD, ``attach_m`` in the payload body frame).
@@ -31,6 +35,7 @@ import numpy as np
 from .airframe import AIRFRAME_KEYS, Airframe
 from .errors import SystemConfigError
 from .geometry import hat
+from .mavlink_connections import ConnectionSpec, ConnectionStringError, conflict, parse_connection
 
 MIN_VEHICLES = 3
 # The autopilot personalities a vehicle can have (sitl_plant/autopilots: one each); "ideal" is the
@@ -105,6 +110,8 @@ class System:
     airframes : (n,) Airframe or None, each vehicle's rotors
     autopilot_parameters : (n,) dict, per vehicle {"ardupilot": {name: value}, "px4": {...}}, the
         parameters each autopilot runs with beyond its defaults
+    connections : (n,) ConnectionSpec or None, each vehicle's link to the ground station (None: the
+        ground station's --bind socket); vehicles with equal specs share one connection
     """
 
     name: str
@@ -125,6 +132,7 @@ class System:
     autopilots: tuple = ()
     airframes: tuple = ()
     autopilot_parameters: tuple = ()
+    connections: tuple = ()
     allocation: np.ndarray = field(init=False, repr=False)  # the paper's P, (6, 3n)
     vehicle_inertia_inv: np.ndarray = field(init=False, repr=False)  # (n, 3, 3)
     attach_hat: np.ndarray = field(init=False, repr=False)  # hat(rho_i), (n, 3, 3)
@@ -169,13 +177,18 @@ class System:
             object.__setattr__(self, "airframes", (None,) * n)
         if not self.autopilot_parameters:
             object.__setattr__(self, "autopilot_parameters", tuple({} for _ in range(n)))
-        for name in ("autopilots", "airframes", "autopilot_parameters"):
+        if not self.connections:
+            object.__setattr__(self, "connections", (None,) * n)
+        for name in ("autopilots", "airframes", "autopilot_parameters", "connections"):
             if len(getattr(self, name)) != n:
                 raise SystemConfigError(name, f"{len(getattr(self, name))} entries for {n} vehicles")
         for i in range(n):
             label = f"vehicle[{i}] (id {self.vehicle_ids[i]})"
             if self.autopilots[i] not in AUTOPILOTS:
                 raise SystemConfigError(f"{label}.autopilot", f"{self.autopilots[i]!r} is not one of {AUTOPILOTS}")
+            if self.connections[i] is not None and not isinstance(self.connections[i], ConnectionSpec):
+                raise SystemConfigError(f"{label}.connection", "must be a ConnectionSpec (parse_connection) or None")
+        self._check_connections()
         ids, counts = np.unique(self.vehicle_ids, return_counts=True)
         if np.any(counts > 1):
             raise SystemConfigError("vehicle.id", f"duplicate vehicle id(s) {ids[counts > 1].tolist()}")
@@ -196,6 +209,18 @@ class System:
         for derived in (p, self.vehicle_inertia_inv, self.attach_hat):
             derived.setflags(write=False)
 
+    def _check_connections(self) -> None:
+        """Two vehicles' connections that cannot both be opened (one device at two rates, one port bound
+        twice) are an error now, not when the ground station opens them."""
+        named = [(i, c) for i, c in enumerate(self.connections) if c is not None]
+        for k, (i, a) in enumerate(named):
+            for j, b in named[k + 1:]:
+                why = conflict(a, b)
+                if why:
+                    raise SystemConfigError(
+                        f"vehicle[{j}] (id {self.vehicle_ids[j]}).connection",
+                        f"{str(b)!r} and vehicle[{i}] (id {self.vehicle_ids[i]})'s {str(a)!r}: {why}")
+
     @property
     def n(self) -> int:
         """Number of vehicles."""
@@ -211,7 +236,7 @@ class System:
         keep = np.setdiff1d(np.arange(self.n), np.atleast_1d(indices))
         kw = {name: getattr(self, name)[keep].copy() for name in _VEHICLE_FIELDS}
         per_vehicle = {name: tuple(getattr(self, name)[i] for i in keep)
-                       for name in ("autopilots", "airframes", "autopilot_parameters")}
+                       for name in ("autopilots", "airframes", "autopilot_parameters", "connections")}
         return System(
             name=f"{self.name}-minus-{list(np.atleast_1d(indices))}", gravity=self.gravity,
             payload_mass=self.payload_mass, payload_inertia=self.payload_inertia.copy(),
@@ -226,7 +251,7 @@ class System:
             name=self.name, gravity=self.gravity, payload_mass=self.payload_mass,
             payload_inertia=self.payload_inertia.copy(), controller_gains=self.controller_gains,
             attitude_gains=self.attitude_gains, autopilots=profiles, airframes=self.airframes,
-            autopilot_parameters=self.autopilot_parameters, **kw,
+            autopilot_parameters=self.autopilot_parameters, connections=self.connections, **kw,
         )
 
     def require_airframes(self) -> None:
@@ -364,7 +389,7 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             raise SystemConfigError("vehicle", "no [[vehicle]] entries", source)
         rows = [_merged(defaults, v) for v in vehicles]
         cols: dict[str, list] = {k: [] for k in _VEHICLE_FIELDS}
-        autopilots, airframes, parameters = [], [], []
+        autopilots, airframes, parameters, connections = [], [], [], []
         for i, v in enumerate(rows):
             where = f"vehicle[{i}]"
             cols["vehicle_ids"].append(int(_number(v, "id", where, source)))
@@ -385,6 +410,7 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
                                for profile in MOTOR_DRIVEN})
             if "max_thrust_n" not in v and airframes[-1] is not None:
                 cols["max_thrust"][-1] = airframes[-1].max_thrust_n
+            connections.append(_connection(v, f"{where} (id {cols['vehicle_ids'][-1]})", source))
         arrays = {k: np.array(vals, dtype=int if k == "vehicle_ids" else float) for k, vals in cols.items()}
         return System(
             name=str(doc.get("name", source or "unnamed")),
@@ -396,6 +422,7 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             autopilots=tuple(autopilots),
             airframes=tuple(airframes),
             autopilot_parameters=tuple(parameters),
+            connections=tuple(connections),
             **arrays,
         )
     except SystemConfigError as exc:
@@ -425,6 +452,15 @@ def _airframe(table, where, source) -> Airframe:
         return Airframe(**values)
     except SystemConfigError as exc:
         raise SystemConfigError(f"{where}.{exc.field.split('.')[-1]}", exc.problem, source) from None
+
+
+def _connection(vehicle, where, source) -> ConnectionSpec | None:
+    if "connection" not in vehicle:
+        return None
+    try:
+        return parse_connection(vehicle["connection"])
+    except ConnectionStringError as exc:
+        raise SystemConfigError(f"{where}.connection", str(exc), source) from None
 
 
 def _parameters(table, where, source) -> dict:
