@@ -169,7 +169,7 @@ class GroundStation:
         try:
             self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
             self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog,
-                                      ReferenceClock(self.inputs, config.lockstep))
+                                      ReferenceClock(self.inputs, config.lockstep), connections=s.connections)
         except Exception:
             self.session.close()
             raise

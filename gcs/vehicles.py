@@ -1,17 +1,23 @@
-"""The ground station's MAVLink side: one UDP socket for all vehicles, told apart by system id.
+"""The ground station's MAVLink side: each vehicle on its connection, told apart by system id.
 
-Works the same against the simulated plant, ArduPilot SITL or real autopilots:
-vehicles are found by their HEARTBEATs (any address), every command is a
-COMMAND_LONG with ``target_system`` set, retried until its COMMAND_ACK. Each
-vehicle's telemetry times are its own clock's; :mod:`.clocks` maps them onto the
-reference clock (TIMESYNC), and ``attitude_time_ms``/``position_time_ms`` are on
-that clock.
+By default one UDP socket (``--bind``) serves all vehicles; a vehicle whose system description
+names a ``connection`` (udpin, udpout, tcp, tcpin, serial: :mod:`protocol.mavlink_connections`)
+is on that one instead, shared with the vehicles that name the same. Works the same against the
+simulated plant, ArduPilot SITL or real autopilots: vehicles are found by their HEARTBEATs,
+every command is a COMMAND_LONG with ``target_system`` set, retried until its COMMAND_ACK, and
+everything for a vehicle goes out on its own connection (to the address it was heard from, on a
+UDP socket serving several). A vehicle's telemetry is only taken from its own connection and
+from one address at a time: a second source claiming its system id is counted and flagged.
+Each vehicle's telemetry times are its own clock's; :mod:`.clocks` maps them onto the
+reference clock (TIMESYNC), and ``attitude_time_ms``/``position_time_ms`` are on that clock.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import select
+import socket
 import struct
 import time
 from dataclasses import dataclass, field
@@ -21,6 +27,7 @@ import numpy as np
 from protocol.geometry import rotation_to_quaternion
 
 from .clocks import ReferenceClock, VehicleClock
+from protocol.mavlink_connections import ConnectionSpec, open_connection, parse_connection
 from protocol.mavlink_link import (
     AUTOPILOT_COMPONENT_ID, GCS_COMPONENT_ID, GCS_SYSTEM_ID, TlogWriter, UdpEndpoint, attitude_from_message,
     attitude_target, command_long, gcs_heartbeat, mavlink,
@@ -36,6 +43,12 @@ RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsup
 # time in four, and 20 tries fail 0.3 % of the time where 4 failed 32 %.
 COMMAND_TIMEOUT_S = 0.5
 COMMAND_RETRIES = 19
+
+# On a UDP socket serving several vehicles, a vehicle's replies go to the address it was last heard
+# from. Another address claiming its system id is dropped and counted (two vehicles set to one id, a
+# stray SITL) unless the vehicle's address has been silent this long: then the vehicle restarted on
+# a new port, and its replies follow it there.
+SOURCE_TAKEOVER_S = 1.0
 
 
 class VehicleError(RuntimeError):
@@ -72,6 +85,9 @@ class VehicleTelemetry:
     statustext: list = field(default_factory=list)
     statustext_id: int = 0  # id of the last STATUSTEXT, whose chunks are joined
     stale_samples: int = 0  # telemetry older than what we had, dropped
+    last_packet_ns: int = 0  # arrival of the last packet taken from it (any message)
+    foreign_packets: int = 0  # packets with its system id from another connection or address, dropped
+    address_changes: int = 0  # times its replies moved to a new address (a restart on a new port)
 
     # Sample times on the reference clock, mapped when asked (the mapping improves as exchanges come).
     @property
@@ -87,42 +103,166 @@ class VehicleTelemetry:
         return self.clock.reference_ms(self.position_boot_ms) if self.clock.synced else self.position_arrival_ms
 
 
+@dataclass(eq=False)
+class VehicleConnection:
+    """One connection and the vehicles on it: ``transport`` is a UdpEndpoint (udpin, ``--bind``) or a
+    :class:`protocol.mavlink_connections.MavutilConnection`."""
+
+    name: str  # the system description's connection string, or "--bind udpin:HOST:PORT"
+    transport: object
+    vehicle_ids: list = field(default_factory=list)
+
+
 class VehicleLinks:
-    """All vehicles of a system behind one local UDP socket (the GCS port, 14550 by default)."""
+    """All vehicles of a system, each on its connection; by default one local UDP socket (``bind``, the
+    GCS port 14550) for all.
+
+    ``connections``: each vehicle's connection (a ConnectionSpec, a connection string, or None for the
+    ``bind`` socket), as a sequence in ``vehicle_ids``' order (``System.connections``) or a dict by
+    system id. Vehicles with equal connections share one; a udpin equal to ``bind`` is that socket.
+    The ``bind`` socket is only opened if some vehicle is on it.
+    """
 
     def __init__(self, vehicle_ids, bind=("127.0.0.1", 14550), tlog: TlogWriter | None = None,
-                 reference: ReferenceClock | None = None):
-        self.endpoint = UdpEndpoint(bind, GCS_SYSTEM_ID, GCS_COMPONENT_ID, tlog)
-        self.vehicles = {int(v): VehicleTelemetry(int(v)) for v in vehicle_ids}
+                 reference: ReferenceClock | None = None, connections=None):
+        ids = [int(v) for v in vehicle_ids]
+        self.vehicles = {vid: VehicleTelemetry(vid) for vid in ids}
+        specs = _per_vehicle(ids, connections)
+        self.connections: list[VehicleConnection] = []
+        self._route: dict[int, VehicleConnection] = {}
+        by_key: dict[tuple, VehicleConnection] = {}
+        bind_key = ("udpin", str(bind[0]), int(bind[1]))
+        try:
+            for vid in ids:
+                spec = specs[vid]
+                # Port 0 asks for a free port: two such sockets are two sockets, --bind's and a named one.
+                key = ("--bind",) if spec is None else (spec.key if spec.key != bind_key or bind_key[2] == 0
+                                                        else ("--bind",))
+                if key not in by_key:
+                    if key == ("--bind",):
+                        transport = UdpEndpoint(tuple(bind), GCS_SYSTEM_ID, GCS_COMPONENT_ID, tlog)
+                        name = "--bind udpin:%s:%d" % transport.address[:2]  # the port bound, if 0 was asked
+                    else:
+                        name, transport = str(spec), open_connection(spec, GCS_SYSTEM_ID, GCS_COMPONENT_ID, tlog)
+                    by_key[key] = VehicleConnection(name, transport)
+                    self.connections.append(by_key[key])
+                by_key[key].vehicle_ids.append(vid)
+                self._route[vid] = by_key[key]
+        except Exception:
+            for c in self.connections:
+                c.transport.close()
+            raise
+        # What code written for one socket reads (its address, counters, encoder): the --bind socket,
+        # or the first vehicle's connection when no vehicle is on it. Totals over every connection:
+        # bad_datagrams; each one's: connection_of(vid).transport.counters.
+        self.endpoint = by_key[("--bind",)].transport if ("--bind",) in by_key else self.connections[0].transport
+        self._dialing = [c.transport for c in self.connections if not c.transport.learns_peers]
+        self._poller = None  # an epoll over every connection's descriptors, when there is more than one
+        self._poller_fds: list[int] = []
+        self._poller_generation = -1
+        self._idle = None
         self.reference = reference  # None: no reference clock (tests that only talk MAVLink)
         self.unknown_sources = 0
         self.unknown_systems: set[int] = set()  # vehicles heard whose system id is not in the description
+        self.foreign_sources: dict[tuple[int, str], int] = {}  # (system id, where from) -> packets dropped
         self.setpoints_sent = 0
         self._next_heartbeat = 0.0
         # Called on every service() while set-up waits (PX4's pre-arm setpoint stream): see .setup.
         self.keepalive = None
 
+    def connection_of(self, system_id: int) -> VehicleConnection:
+        """The connection vehicle ``system_id`` is on."""
+        return self._route[system_id]
+
+    def connection_status(self) -> dict[str, str]:
+        """Each connection's state, by name ("connected to 127.0.0.1:5760", "lost: ...", "listening")."""
+        return {c.name: getattr(c.transport, "status", None) or "listening on %s:%d" % c.transport.address[:2]
+                for c in self.connections}
+
+    @property
+    def bad_datagrams(self) -> int:
+        """Datagrams (or runs of stream bytes) that held no valid packet, on every connection."""
+        return sum(c.transport.counters.bad_datagrams for c in self.connections)
+
+    # -- waiting ---------------------------------------------------------------------
+
+    def _filenos(self) -> list[int]:
+        return [fd for c in self.connections for fd in c.transport.filenos()]
+
     def fileno(self) -> int:
-        return self.endpoint.fileno()
+        """A descriptor that is readable when any connection has input, for ``select([links], ...)``:
+        the socket itself when there is one connection with one descriptor (as before), else an epoll
+        descriptor over all of them, kept up to date as TCP and serial links reconnect (Linux; where
+        there is no epoll, the first connection's descriptor: :meth:`wait` waits on all)."""
+        if len(self.connections) == 1 and not self._dialing:
+            return self.endpoint.fileno()
+        if not hasattr(select, "epoll"):
+            fds = self._filenos()
+            if fds:
+                return fds[0]
+            if self._idle is None:  # nothing up: a descriptor that never becomes readable
+                self._idle = socket.socketpair()
+            return self._idle[0].fileno()
+        generation = sum(t.generation for t in self._dialing)
+        if self._poller is None or generation != self._poller_generation:
+            self._poller_generation = generation
+            if self._poller is None:
+                self._poller = select.epoll()
+            for fd in self._poller_fds:
+                try:
+                    self._poller.unregister(fd)
+                except OSError:  # closed since: epoll dropped it by itself
+                    pass
+            self._poller_fds = self._filenos()
+            for fd in self._poller_fds:
+                self._poller.register(fd, select.EPOLLIN)
+        return self._poller.fileno()
+
+    def wait(self, timeout_s: float) -> bool:
+        """Until some connection has input or ``timeout_s`` passed; True if input is waiting."""
+        fds = self._filenos()
+        if not fds:  # every connection down and reconnecting
+            time.sleep(timeout_s)
+            return False
+        return bool(select.select(fds, [], [], timeout_s)[0])
 
     # -- receiving -------------------------------------------------------------------
 
     def service(self) -> int:
         """Read everything waiting, send our heartbeat when due; returns the number of messages."""
+        for transport in self._dialing:
+            connects = transport.counters.connects
+            transport.service()  # reconnects, queued stream bytes
+            if transport.counters.connects != connects:
+                transport.send(gcs_heartbeat())  # at once: a vehicle reached by udpout learns us from it
         now = time.monotonic()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0
-            for v in self.vehicles.values():
-                if v.address is not None:
-                    self.endpoint.send(gcs_heartbeat(), v.address)
-        received = self.endpoint.receive()
-        for rx in received:
-            self._handle(rx)
+            self._send_heartbeats()
+        count = 0
+        for connection in self.connections:
+            received = connection.transport.receive()
+            for rx in received:
+                self._handle(rx, connection)
+            count += len(received)
         if self.keepalive is not None:
             self.keepalive()
-        return len(received)
+        return count
 
-    def _handle(self, rx):
+    def _send_heartbeats(self) -> None:
+        """Ours, once a second, on every connection: to each vehicle address heard on a UDP socket, and
+        on a connection with one peer whether heard from or not (a udpout peer learns us from it)."""
+        for connection in self.connections:
+            transport = connection.transport
+            if not transport.learns_peers:
+                if transport.connected:
+                    transport.send(gcs_heartbeat())
+                continue
+            for address in dict.fromkeys(self.vehicles[vid].address for vid in connection.vehicle_ids):
+                if address is not None:
+                    transport.send(gcs_heartbeat(), address)
+
+    def _handle(self, rx, connection: VehicleConnection | None = None):
         msg = rx.message
         v = self.vehicles.get(msg.get_srcSystem())
         if v is None:
@@ -130,7 +270,20 @@ class VehicleLinks:
             if msg.get_type() == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
                 self.unknown_systems.add(msg.get_srcSystem())
             return
+        own = self._route[v.system_id]
+        connection = connection or own
+        if connection is not own:
+            return self._foreign(v, f"{connection.name} from {_where(rx.address)}", f"not its connection {own.name}")
+        if (own.transport.learns_peers and v.address is not None and rx.address != v.address):
+            if rx.arrival_ns - v.last_packet_ns < SOURCE_TAKEOVER_S * 1e9:
+                return self._foreign(v, f"{own.name} from {_where(rx.address)}",
+                                     f"it is heard from {_where(v.address)}")
+            log.warning("vehicle %d: now heard from %s on %s (was %s, silent %.1f s): replies go there",
+                        v.system_id, _where(rx.address), own.name, _where(v.address),
+                        (rx.arrival_ns - v.last_packet_ns) / 1e9)
+            v.address_changes += 1
         v.address = rx.address
+        v.last_packet_ns = rx.arrival_ns
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             if msg.type == mavlink.MAV_TYPE_GCS:
@@ -182,6 +335,24 @@ class VehicleLinks:
             v.statustext_id = getattr(msg, "id", 0)
             log.info("vehicle %d: %s", v.system_id, text)
 
+    def _foreign(self, v: VehicleTelemetry, where: str, why: str) -> None:
+        """A packet with a known vehicle's system id from elsewhere: dropped, counted, flagged once per source."""
+        v.foreign_packets += 1
+        key = (v.system_id, where)
+        if key not in self.foreign_sources:
+            log.warning("vehicle %d: packets with its system id on %s are dropped (%s): two vehicles with one "
+                        "MAV_SYSID, or a second link to it?", v.system_id, where, why)
+        self.foreign_sources[key] = self.foreign_sources.get(key, 0) + 1
+
+    def _send(self, system_id: int, message) -> None:
+        """``message`` on the vehicle's own connection (to the address it was heard from, on UDP)."""
+        transport = self._route[system_id].transport
+        address = self.vehicles[system_id].address
+        if transport.learns_peers and address is None:
+            transport.counters.send_errors += 1  # not heard yet: nowhere to send it on a shared socket
+            return
+        transport.send(message, address)
+
     def _arrival_ms(self, arrival_ns: int) -> int:
         """The reference time of an arrival: a sample's time for a vehicle whose clock is not mapped
         (the best there is for one that does not answer TIMESYNC)."""
@@ -193,7 +364,7 @@ class VehicleLinks:
             if self.reference is not None and (now := self.reference.now_s(rx.arrival_ns)) is not None:
                 v.clock.on_reply(int(msg.tc1), int(msg.ts1), now)
         else:  # the vehicle asks for our time (ArduPilot does, to measure its link): answer in ns
-            self.endpoint.send(mavlink.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1), rx.address)
+            self._send(v.system_id, mavlink.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
 
     def request_timesync(self, system_ids) -> None:
         """One TIMESYNC request to each vehicle, stamped with the reference time now (see .clocks)."""
@@ -203,7 +374,7 @@ class VehicleLinks:
         request = mavlink.MAVLink_timesync_message(0, int(round(now * 1e9)))
         for vid in system_ids:
             if self.vehicles[vid].address is not None:
-                self.endpoint.send(request, self.vehicles[vid].address)
+                self._send(vid, request)
 
     def unsynced(self) -> list[int]:
         """Vehicles whose clock has not been mapped yet (no TIMESYNC answer)."""
@@ -223,7 +394,7 @@ class VehicleLinks:
             raise VehicleError(f"vehicle {system_id}: no heartbeat yet, cannot send command {command}")
         for attempt in range(retries + 1):
             sent = time.monotonic_ns()
-            self.endpoint.send(command_long(system_id, command, *params, confirmation=attempt), v.address)
+            self._send(system_id, command_long(system_id, command, *params, confirmation=attempt))
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 self.service()
@@ -253,7 +424,7 @@ class VehicleLinks:
         for attempt in range(retries + 1):
             sent = time.monotonic_ns()
             for vid in pending:
-                self.endpoint.send(command_long(vid, command, *params, confirmation=attempt), self.vehicles[vid].address)
+                self._send(vid, command_long(vid, command, *params, confirmation=attempt))
             deadline = time.monotonic() + timeout_s
             while pending and time.monotonic() < deadline:
                 self.service()
@@ -280,8 +451,8 @@ class VehicleLinks:
         if v.address is None:
             return
         for message_id, rate_hz in rates_hz.items():
-            self.endpoint.send(command_long(system_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz),
-                               v.address)
+            self._send(system_id, command_long(system_id, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id,
+                                               1e6 / rate_hz))
 
     def require(self, system_id: int, command: int, *params: float, what: str) -> None:
         result = self.command(system_id, command, *params)
@@ -319,7 +490,7 @@ class VehicleLinks:
         v.params.pop(name, None)
         v.param_errors.pop(name, None)
         for _ in range(retries + 1):
-            self.endpoint.send(msg, v.address)
+            self._send(system_id, msg)
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 self.service()
@@ -343,11 +514,17 @@ class VehicleLinks:
         quaternions = rotation_to_quaternion(attitude)
         # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
         # the packing of the others' (each send also wakes the receiver, which takes a while here).
+        # Each is packed by its own connection's encoder (MAVLink sequence numbers are per link).
         packets = [attitude_target(self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i],
-                                   throttle[i], 0 if type_masks is None else type_masks[i]).pack(self.endpoint.encoder)
+                                   throttle[i], 0 if type_masks is None else type_masks[i]
+                                   ).pack(self._route[vid].transport.encoder)
                    for i, vid in enumerate(system_ids)]
         for vid, data in zip(system_ids, packets):
-            self.endpoint.send_raw(data, self.vehicles[vid].address)
+            transport, address = self._route[vid].transport, self.vehicles[vid].address
+            if transport.learns_peers and address is None:
+                transport.counters.send_errors += 1
+                continue
+            transport.send_raw(data, address)
         self.setpoints_sent += len(system_ids)
 
     def _boot_ms(self, system_id: int, reference_ms: int) -> int:
@@ -355,4 +532,33 @@ class VehicleLinks:
         return clock.boot_ms(reference_ms) if clock.synced else reference_ms
 
     def close(self):
-        self.endpoint.close()
+        for connection in self.connections:
+            connection.transport.close()
+        if self._poller is not None:
+            self._poller.close()
+            self._poller = None
+        for sock in self._idle or ():
+            sock.close()
+
+
+def _per_vehicle(ids: list[int], connections) -> dict[int, ConnectionSpec | None]:
+    """Each vehicle's ConnectionSpec (None: the --bind socket) from a sequence in ``ids``' order or a dict."""
+    if connections is None:
+        return {vid: None for vid in ids}
+    if isinstance(connections, dict):
+        unknown = set(int(k) for k in connections) - set(ids)
+        if unknown:
+            raise ValueError(f"connections given for system id(s) {sorted(unknown)}, not among the vehicles {ids}")
+        given = {int(k): c for k, c in connections.items()}
+        items = [given.get(vid) for vid in ids]
+    else:
+        items = list(connections)
+        if len(items) != len(ids):
+            raise ValueError(f"{len(items)} connections for {len(ids)} vehicles")
+    return {vid: (parse_connection(c) if isinstance(c, str) else c) for vid, c in zip(ids, items)}
+
+
+def _where(address) -> str:
+    if isinstance(address, tuple) and len(address) == 2:
+        return f"{address[0]}:{address[1]}"
+    return str(address)
