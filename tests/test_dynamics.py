@@ -60,17 +60,29 @@ def _free_flight(system, state, steps, dt, stepper=step):
 
 @pytest.fixture(params=["numpy", "compiled"])
 def stepper(request, system):
-    """The integrator's step: the numpy reference, or the compiled plant the server flies."""
+    """The integrator's step: the numpy reference, or the compiled plant the server flies.
+
+    ``stepper.long_steps``: how many 1 ms steps the long-run invariants take. 10 s for the compiled
+    plant; 2 s for the numpy reference, which is 100 times slower per step and is held to the
+    compiled step to 1e-13 by test_compiled_plant_matches_the_numpy_reference.
+    """
     if request.param == "numpy":
-        return step
+        def numpy_step(*args):
+            return step(*args)
+        numpy_step.long_steps = 2_000
+        return numpy_step
     plants = {}
-    return lambda sys_, *args: plants.setdefault(id(sys_), CompiledPlant(sys_)).step(*args)
+
+    def compiled_step(sys_, *args):
+        return plants.setdefault(id(sys_), CompiledPlant(sys_)).step(*args)
+    compiled_step.long_steps = 10_000
+    return compiled_step
 
 
 def test_energy_conserved_with_zero_thrust(system, stepper):
-    """10 s at 1 kHz of a tumbling, falling system: relative energy drift < 1e-6."""
+    """10 s (2 s for the numpy reference) at 1 kHz of a tumbling, falling system: relative energy drift < 1e-6."""
     state = random_state(system, np.random.default_rng(3), speed=1.0)
-    final, energies = _free_flight(system, state, 10_000, 1e-3, stepper)
+    final, energies = _free_flight(system, state, stepper.long_steps, 1e-3, stepper)
     # Normalize by the largest energy term in play (the fall makes kinetic energy grow).
     scale = max(abs(energies).max(), 1.0)
     drift = abs(energies - energies[0]).max() / scale
@@ -85,7 +97,7 @@ def test_energy_conserved_without_gravity(stepper):
     base = load_system("lee2014")
     system = dataclasses.replace(base, gravity=1e-12)
     state = random_state(system, np.random.default_rng(5), speed=1.0)
-    _, energies = _free_flight(system, state, 10_000, 1e-3, stepper)
+    _, energies = _free_flight(system, state, stepper.long_steps, 1e-3, stepper)
     drift = abs(energies - energies[0]).max() / abs(energies[0])
     assert drift < 1e-6, drift
 
@@ -95,7 +107,7 @@ def test_constraints_hold_after_many_steps(system, stepper):
     state = random_state(system, rng, speed=1.5)
     thrust = np.full(system.n, 12.0)
     moment = 0.01 * rng.normal(size=(system.n, 3))
-    for _ in range(10_000):
+    for _ in range(stepper.long_steps):
         state = stepper(system, state, thrust, moment, 1e-3)
     eye = np.eye(3)
     assert np.abs(np.linalg.norm(state.q, axis=1) - 1).max() < 1e-9

@@ -210,9 +210,9 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
             while (sub.payload is None or sub.links is None or not sub.presence.ready) and time.monotonic() < deadline:
                 time.sleep(0.02)
                 sub.poll()
-            first = sub.payload.header.seq
-            for _ in range(50):  # 0.5 s, polled more often than the ring fills
-                time.sleep(0.01)
+            first = sub.payload.header
+            while sub.payload.header.sim_time < first.sim_time + 0.5 and time.monotonic() < deadline:
+                time.sleep(0.01)  # polled more often than the ring fills
                 sub.poll()
             payload, links = sub.latest()
             # a bad sample on the same key is counted and dropped
@@ -225,7 +225,9 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
             sub.close()
     np.testing.assert_allclose(payload.x0, [1.0, 4.8, 0.0])
     assert payload.header.phase == zenoh_link.PHASE_HELD
-    assert 60 < payload.header.seq - first < 140  # ~200 Hz for 0.5 s
+    # One sample a 5 ms tick of the plant's own clock (not of ours: this machine stalls).
+    ticks = (payload.header.sim_time - first.sim_time) / 0.005
+    assert ticks >= 99 and payload.header.seq - first.seq == round(ticks)
     np.testing.assert_allclose(links.q, np.tile([0, 0, 1.0], (3, 1)))
 
 
