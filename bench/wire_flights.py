@@ -103,6 +103,7 @@ def row(p: Profile, summary: dict, log: FlightLog | None, gains_of: str | None =
          "landed": summary["outcome"] == "landed", "floor_m": p.floor_m, "goal_m": p.goal_m,
          "flight_end_s": None if log is None else float(log.t[-1]), "wall_s": wall_s,
          "setpoints_sent": summary.get("setpoints_sent"), "lockstep_timeouts": summary.get("lockstep_timeouts"),
+         "fallback_cycles": (summary.get("input_counters") or {}).get("fallback_cycles"),
          "thrust_saturated_cycles": summary.get("thrust_saturated_cycles"),
          "slack_command_cycles": summary.get("slack_command_cycles")}
     errors = None
@@ -158,4 +159,12 @@ def format_table(rows: list[dict]) -> str:
             f"{goal}{_mark(r['meets_goal'])} | {_sci(r['payload_attitude_error_max'])} | "
             f"{_sci(r['link_direction_error_max'])} | {_sci(r['vehicle_attitude_error_max'])} | "
             f"{'—' if tension is None else f'{tension:.2f}'} |")
+    for r in rows:
+        # The plant went on without our setpoints, or a cycle ran without its tick's payload sample
+        # (a loaded machine): not the exact lockstep flight, and such a cycle logs the previous
+        # tick's payload state against this tick's reference (one row of 7 mm seen on lee2014).
+        if (r.get("lockstep_timeouts") or 0) > 0 or (r.get("fallback_cycles") or 0) > 0:
+            lines.append(f"\n{r['label']}: {r.get('lockstep_timeouts') or 0} lockstep timeout(s), "
+                         f"{r.get('fallback_cycles') or 0} cycle(s) without the tick's payload sample: "
+                         "not the exact lockstep flight, fly it again")
     return "\n".join(lines)
