@@ -401,15 +401,32 @@ class FlightLoop:
 
         Up to ``input_wait_s`` while samples have been arriving, but only ``GAP_INPUT_WAIT_S``
         once a gap has begun (the last cycle went without one): nothing is coming then.
+
+        A new sample up to a period before ``tick_ms`` counts as that tick's: ``tick_ms`` is a
+        vehicle's time as mapped by TIMESYNC, and a firmware can map a few ms ahead of its true
+        time. ArduPilot answers with the request's estimated receive time, corrected for serial
+        transmission (``GCS_MAVLINK::timesync_receive_timestamp_ns``), but stamps its attitude with
+        ``AP_HAL::millis()`` at sending: 4 ms apart on the SITL firmware in lockstep. PX4 answers
+        with its lockstep time, up to a 4 ms sensor step behind the plant's tick. Waiting for a
+        payload sample that late (in lockstep the plant holds it until we answer) stalled every other
+        tick for the whole wait.
         """
-        limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if self.in_gap else self.config.input_wait_s
+        # The last cycle had no payload sample; if that tick's sample came after all (late, not lost:
+        # a firmware's attitude goes out while the plant is still stepping to the tick, before the
+        # tick's payload sample), it was no gap, and this tick's sample is worth the full wait.
+        # (The last cycle's time is a vehicle's, as mapped: a period of slack, as for earliest_ms below.)
+        period_ms = int(round(self.period * 1000))
+        newest_ms = int(round(self.inputs.latest()[0].header.sim_time * 1000))
+        in_gap = self.in_gap and newest_ms < self.last_cycle_ms - CLOCK_TOLERANCE_MS - period_ms
+        limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if in_gap else self.config.input_wait_s
+        earliest_ms = tick_ms - CLOCK_TOLERANCE_MS - period_ms
         start = time.monotonic_ns()
         deadline = start + limit * 1e9
         while True:
             self._poll()  # read before the clock, as in _complete_tick
             payload = self.inputs.latest()[0]
-            if (payload.header.seq > self.last_payload_seq
-                    and int(round(payload.header.sim_time * 1000)) >= tick_ms - CLOCK_TOLERANCE_MS):
+            sample_ms = int(round(payload.header.sim_time * 1000))
+            if payload.header.seq > self.last_payload_seq and sample_ms > self.last_cycle_ms and sample_ms >= earliest_ms:
                 return True
             if time.monotonic_ns() >= deadline:
                 return False
