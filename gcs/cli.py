@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--connect-timeout", type=float, default=15.0, help="s to wait for vehicles and states")
     fly_p.add_argument("--tlog", default=None, help="write every MAVLink packet to this tlog")
     fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
+    fly_p.add_argument("--summary", default=None, metavar="FILE",
+                       help="write the flight's summary (errors, counters, each vehicle's TIMESYNC round trips) as JSON")
     fly_p.add_argument("--compensate", type=float, default=0.0, metavar="MS",
                        help="known delay to predict the state over, ms (default 0)")
     fly_p.add_argument("--input-wait", type=float, default=None, metavar="MS",
@@ -151,8 +155,15 @@ def _fly(args, system) -> int:
     ))
     if args.log_npz and result.log is not None:
         result.log.save_npz(args.log_npz)
+    if args.summary:
+        Path(args.summary).write_text(json.dumps(result.summary(args.duration), indent=2, default=float))
     print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
           f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
+    for vid, clock in result.clocks.items():
+        rt = clock.get("round_trip_ms")
+        print(f"vehicle {vid}: " + (f"TIMESYNC round trip p50 {rt['p50']:.1f} ms, p99 {rt['p99']:.1f} ms, "
+                                    f"max {rt['max']:.1f} ms ({clock['timesync_replies']} answers)"
+                                    if rt else "no TIMESYNC answers (timed by arrival)"))
     return 0 if result.outcome == "landed" else 1
 
 
@@ -167,7 +178,6 @@ def _input_waits(args) -> dict:
 
 
 def _sweep(args) -> int:
-    from pathlib import Path
 
     from .sweep import SweepConfig, format_margins, run_sweep
 
@@ -203,7 +213,6 @@ def _as_flown(system, autopilot: str | None, firmware: str | None):
 
 def _demo(args, system) -> int:
     import time
-    from pathlib import Path
 
     from .demo import DemoConfig, format_summary, run_demo
 

@@ -26,6 +26,8 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from protocol import zenoh_link
 
 # Exchanges remembered per vehicle; of these the one with the shortest round trip is used. At one
@@ -87,6 +89,8 @@ class VehicleClock:
 
     exchanges: deque = field(default_factory=lambda: deque(maxlen=SYNC_WINDOW))  # (round trip s, offset s)
     replies: int = 0
+    # Every round trip of the flight (s), for the link's latency figures: 5 Hz, so 3000 in 10 minutes.
+    round_trips: list = field(default_factory=list)
     offset_s: float = 0.0  # how far the vehicle's clock is ahead of the reference clock (s), once synced
 
     def on_reply(self, tc1_ns: int, ts1_ns: int, reply_reference_s: float) -> None:
@@ -96,6 +100,7 @@ class VehicleClock:
         if not (math.isfinite(round_trip) and 0.0 <= round_trip < 5.0):
             return  # not one of ours, or from before a restart of the reference clock
         self.exchanges.append((round_trip, tc1_ns / 1e9 - (sent_s + reply_reference_s) / 2.0))
+        self.round_trips.append(round_trip)
         self.replies += 1
         best = min(range(len(self.exchanges)), key=lambda k: (self.exchanges[k][0], -k))  # ties: the newest
         self.offset_s = self.exchanges[best][1]
@@ -110,9 +115,16 @@ class VehicleClock:
         return min(rt for rt, _ in self.exchanges) if self.exchanges else None
 
     def summary(self) -> dict:
-        """Offset (s), shortest recent round trip (s) and the number of answers, for the run's report."""
+        """For the run's report: offset (s), shortest recent round trip (s), the number of answers, and
+        the round trips of the whole flight (ms: min, p50, p99, max), the link's latency as measured
+        against a real vehicle (half of it one way, on a symmetric link)."""
+        spread = None
+        if self.round_trips:
+            a = np.array(self.round_trips) * 1e3
+            spread = {"min": float(a.min()), "p50": float(np.percentile(a, 50)),
+                      "p99": float(np.percentile(a, 99)), "max": float(a.max())}
         return {"offset_s": self.offset_s if self.synced else None, "round_trip_s": self.round_trip_s,
-                "timesync_replies": self.replies}
+                "timesync_replies": self.replies, "round_trip_ms": spread}
 
     def reference_ms(self, boot_ms: int) -> int:
         """The reference time (whole ms) of a sample stamped ``boot_ms`` on the vehicle's clock.

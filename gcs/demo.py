@@ -21,7 +21,6 @@ import numpy as np
 from protocol.system import System
 
 from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig, GroundStation
-from .metrics import tracking_errors
 
 
 @dataclass
@@ -123,39 +122,24 @@ def compensation_s(config: DemoConfig) -> float:
 
 
 def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
-    summary = {"outcome": result.outcome, "lockstep": config.lockstep, "duration_s": config.duration_s,
-               "impairment": plant_stats.get("impairment"), "compensated_delay_s": compensation_s(config)}
-    if result.log is not None and result.log.t[-1] >= config.duration_s - 1e-6:
-        start = max(0.0, config.duration_s - 10.0)
-        e = tracking_errors(result.log, start, config.duration_s)
-        summary.update({k: v for k, v in e.as_dict().items()})
+    """The ground station's summary (``FlightResult.summary``) with what the plant measured."""
+    summary = result.summary(config.duration_s)
     vehicles = plant_stats.get("vehicles", [])
     summary.update({
-        "setpoints_sent": result.setpoints_sent,
+        "lockstep": config.lockstep,
+        "impairment": plant_stats.get("impairment"),
+        "compensated_delay_s": compensation_s(config),
         "setpoints_received": sum(v["setpoints_accepted"] for v in vehicles) + sum(
             sum(v["setpoints_rejected"].values()) for v in vehicles),
         "setpoints_accepted": sum(v["setpoints_accepted"] for v in vehicles),
         "setpoints_rejected": sum(sum(v["setpoints_rejected"].values()) for v in vehicles),
         "loop_latency_ms": plant_stats.get("latency_ms"),
-        "control_cycles": result.cycles,
         "missed_control_periods": plant_stats.get("ticks_without_setpoint"),
-        "missed_payload_samples": result.missed_samples,
         "plant_overruns": plant_stats.get("overruns"),
         "lockstep_timeouts": plant_stats.get("lockstep_timeouts"),
-        "thrust_saturated_cycles": result.saturated_cycles,
-        "slack_command_cycles": result.slack_command_cycles,
         "slack_events": plant_stats.get("slack_events"),
-        "control_errors": result.control_errors,
-        "bad_zenoh_samples": result.bad_zenoh_samples,
-        "bad_datagrams": result.bad_datagrams,
-        "compute_ms": result.compute_ms,
-        "input_wait_ms": result.input_wait_ms,
         "plant_outcome": plant_stats.get("outcome"),
         "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),
-        "input_events": result.events,
-        "lost_vehicles": result.lost_vehicles,
-        "vehicle_clocks": result.clocks,
-        "input_counters": result.counters,
         "vehicle_setpoint_timeouts": [v["setpoint_timeouts"] for v in vehicles],
     })
     return summary

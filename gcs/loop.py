@@ -37,7 +37,7 @@ from protocol.system import System, allocation_rank, normalized_from_thrust
 
 from .clocks import ReferenceClock
 from .control import ControlError, Controller
-from .metrics import FlightLog
+from .metrics import FlightLog, tracking_errors
 from .inputs import InputHealth, links_from_vehicles
 from .predictor import align_vehicles, predict
 from .setup import disarm_all, set_up, stream_rates
@@ -148,6 +148,31 @@ class FlightResult:
     counters: dict = field(default_factory=dict)
     lost_vehicles: list = field(default_factory=list)  # what was lost, when, rank(P) of the rest, what was done
     clocks: dict = field(default_factory=dict)  # vehicle id -> its clock against the reference (.clocks)
+
+    def summary(self, duration_s: float) -> dict:
+        """What the ground station itself measured, as JSON: the tracking errors over the last 10 s
+        of the trajectory (when it was flown to its end), counters, timings and each vehicle's clock
+        and TIMESYNC round trips. ``gcs fly --summary`` writes it; ``gcs demo`` adds the plant's."""
+        summary = {"outcome": self.outcome, "duration_s": duration_s}
+        if self.log is not None and self.log.t[-1] >= duration_s - 1e-6:
+            summary.update(tracking_errors(self.log, max(0.0, duration_s - 10.0), duration_s).as_dict())
+        summary.update({
+            "setpoints_sent": self.setpoints_sent,
+            "control_cycles": self.cycles,
+            "missed_payload_samples": self.missed_samples,
+            "thrust_saturated_cycles": self.saturated_cycles,
+            "slack_command_cycles": self.slack_command_cycles,
+            "control_errors": self.control_errors,
+            "bad_zenoh_samples": self.bad_zenoh_samples,
+            "bad_datagrams": self.bad_datagrams,
+            "compute_ms": self.compute_ms,
+            "input_wait_ms": self.input_wait_ms,
+            "input_events": self.events,
+            "lost_vehicles": self.lost_vehicles,
+            "vehicle_clocks": self.clocks,
+            "input_counters": self.counters,
+        })
+        return summary
 
 
 class GroundStation:
@@ -306,6 +331,7 @@ class FlightLoop:
         self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
         self.ending = False
+        self.return_requested = False  # Ctrl-C once: end the trajectory now and land (see run)
         self.disarm_at = None
         self.rows = []
         self.last_payload_seq = -1
@@ -435,67 +461,82 @@ class FlightLoop:
     # -- the loop --------------------------------------------------------------------
 
     def run(self) -> FlightResult:
-        outcome = "timeout"
-        last_input_ns = time.monotonic_ns()
-        try:
-            while True:
-                self._wait()
-                payload, link_sample = self.inputs.latest()
-                # a tick is commanded once: a payload sample of a tick already commanded is only stored
-                new_payload = (payload.header.seq > self.last_payload_seq
-                               and int(round(payload.header.sim_time * 1000)) > self.last_cycle_ms)
-                newest_attitude_ms = max(v.attitude_time_ms for v in self.vehicles)
-                new_attitude = (newest_attitude_ms - CLOCK_TOLERANCE_MS
-                                > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000))))
-                if not new_payload and new_attitude:
-                    # Vehicles report a newer tick than the payload: give its payload sample a moment.
-                    new_payload = self._await_payload(newest_attitude_ms)
-                    payload, link_sample = self.inputs.latest()
-                if not new_payload and not new_attitude:
-                    if time.monotonic_ns() - last_input_ns > 3e9:
-                        raise ConnectionTimeout("no new payload samples or vehicle telemetry from the plant for 3 s")
-                    continue
-                last_input_ns = time.monotonic_ns()
-                if new_payload:
-                    self._complete_tick(payload)
-                    payload, link_sample = self.inputs.latest()
-                    if self.last_payload_seq >= 0:
-                        self.counts["missed"] += max(0, payload.header.seq - self.last_payload_seq - 1)
-                    self.last_payload_seq = payload.header.seq
-                    state_ms = int(round(payload.header.sim_time * 1000))
-                else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
-                    self.counts["fallback_cycles"] += 1
-                    state_ms = newest_attitude_ms
-                self._expect_next_tick(state_ms, new_payload)
-                self.in_gap = not new_payload
-                phase = payload.header.phase
-                if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
-                    self._sync_clocks_exactly()  # before any of this tick's vehicle times is looked at
-                self.last_phase = phase
-                if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
-                    outcome = "crashed" if phase == zenoh_link.PHASE_CRASHED else "landed"
-                    break
-                # Flight time of the state used: the payload sample's (exact, from the plant's step count),
-                # moved on by how far the vehicles' tick is past it in a cycle without a payload sample.
-                t = payload.header.flight_time
-                if not new_payload:
-                    t += state_ms / 1000.0 - payload.header.sim_time
-                times = self._times(payload, link_sample)
-                # "Now" is the newest input's time; a vehicle's counts only beyond the clock mapping's
-                # tolerance, so that a mapping a millisecond off cannot make this tick's payload look old.
-                newest_vehicle = max(times[f"vehicle {vid}"] for vid in self.ids) - CLOCK_TOLERANCE_MS / 1e3
-                ages = self.health.update(times, t, now=max(times["payload"], times["links"], newest_vehicle))
-                self._check_lost(t, ages)
-                if self._end_sequence(t):
-                    continue
-                self._cycle(t, state_ms, payload, link_sample, ages, phase)
-        except KeyboardInterrupt:
-            outcome = "interrupted"
-            log.warning("interrupted: disarming now, without the return to the stand")
-            self._disarm_all()
+        """Fly until the plant reports the payload landed or crashed.
+
+        Ctrl-C (SIGINT) once ends the trajectory where it is: the payload is flown back to its
+        stand and landed as at the trajectory's end (disarming in the air would drop it). Ctrl-C
+        again disarms at once, where the vehicles are.
+        """
+        outcome = None
+        while outcome is None:
+            try:
+                outcome = self._fly()
+            except KeyboardInterrupt:
+                if self.return_requested or self.ending:
+                    outcome = "interrupted"
+                    log.warning("interrupted again: disarming now, where the vehicles are")
+                    self._disarm_all()
+                else:
+                    self.return_requested = True
+                    log.warning("interrupted: flying the payload back to its stand and landing "
+                                "(Ctrl-C again: disarm now)")
         if self.config.progress:
             print(file=sys.stderr)
         return self._result(outcome)
+
+    def _fly(self) -> str:
+        """The control loop; returns the plant's outcome ("landed" or "crashed")."""
+        last_input_ns = time.monotonic_ns()
+        while True:
+            self._wait()
+            payload, link_sample = self.inputs.latest()
+            # a tick is commanded once: a payload sample of a tick already commanded is only stored
+            new_payload = (payload.header.seq > self.last_payload_seq
+                           and int(round(payload.header.sim_time * 1000)) > self.last_cycle_ms)
+            newest_attitude_ms = max(v.attitude_time_ms for v in self.vehicles)
+            new_attitude = (newest_attitude_ms - CLOCK_TOLERANCE_MS
+                            > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000))))
+            if not new_payload and new_attitude:
+                # Vehicles report a newer tick than the payload: give its payload sample a moment.
+                new_payload = self._await_payload(newest_attitude_ms)
+                payload, link_sample = self.inputs.latest()
+            if not new_payload and not new_attitude:
+                if time.monotonic_ns() - last_input_ns > 3e9:
+                    raise ConnectionTimeout("no new payload samples or vehicle telemetry from the plant for 3 s")
+                continue
+            last_input_ns = time.monotonic_ns()
+            if new_payload:
+                self._complete_tick(payload)
+                payload, link_sample = self.inputs.latest()
+                if self.last_payload_seq >= 0:
+                    self.counts["missed"] += max(0, payload.header.seq - self.last_payload_seq - 1)
+                self.last_payload_seq = payload.header.seq
+                state_ms = int(round(payload.header.sim_time * 1000))
+            else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
+                self.counts["fallback_cycles"] += 1
+                state_ms = newest_attitude_ms
+            self._expect_next_tick(state_ms, new_payload)
+            self.in_gap = not new_payload
+            phase = payload.header.phase
+            if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
+                self._sync_clocks_exactly()  # before any of this tick's vehicle times is looked at
+            self.last_phase = phase
+            if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
+                return "crashed" if phase == zenoh_link.PHASE_CRASHED else "landed"
+            # Flight time of the state used: the payload sample's (exact, from the plant's step count),
+            # moved on by how far the vehicles' tick is past it in a cycle without a payload sample.
+            t = payload.header.flight_time
+            if not new_payload:
+                t += state_ms / 1000.0 - payload.header.sim_time
+            times = self._times(payload, link_sample)
+            # "Now" is the newest input's time; a vehicle's counts only beyond the clock mapping's
+            # tolerance, so that a mapping a millisecond off cannot make this tick's payload look old.
+            newest_vehicle = max(times[f"vehicle {vid}"] for vid in self.ids) - CLOCK_TOLERANCE_MS / 1e3
+            ages = self.health.update(times, t, now=max(times["payload"], times["links"], newest_vehicle))
+            self._check_lost(t, ages)
+            if self._end_sequence(t):
+                continue
+            self._cycle(t, state_ms, payload, link_sample, ages, phase)
 
     def _sync_clocks_exactly(self) -> None:
         """At the start of a lockstep flight: map every vehicle's clock before the first setpoint.
@@ -528,8 +569,10 @@ class FlightLoop:
 
     def _end_sequence(self, t: float) -> bool:
         """Switch to the return at the end of the trajectory; disarm over the stand. True: no command this cycle."""
-        if not self.ending and t >= self.config.duration_s:
-            at = self.config.duration_s
+        if not self.ending and (t >= self.config.duration_s or self.return_requested):
+            at = min(t, self.config.duration_s)
+            if self.return_requested:
+                self._say(t, f"trajectory ended at {at:.2f} s (interrupted): returning to the stand")
             self.trajectory = Then(self.trajectory, ReturnToRest(self.trajectory.at(at), tuple(self.stand),
                                                                  self.config.return_s), at)
             self.ending = True
@@ -752,5 +795,9 @@ class FlightLoop:
             clocks={vid: v.clock.summary() for vid, v in zip(self.ids, self.vehicles)},
             counters={**{k: v for k, v in c.items() if k not in ("missed", "saturated", "slack", "control_errors", "cycles")},
                       "stale_zenoh_samples": self.inputs.stale_samples,
-                      "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles)},
+                      "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles),
+                      # packets with a vehicle's id from a connection or address not its own, dropped
+                      "foreign_packets": {vid: v.foreign_packets for vid, v in zip(self.ids, self.vehicles)},
+                      "foreign_sources": [[sysid, where, count] for (sysid, where), count
+                                          in self.links.foreign_sources.items()]},
         )

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import select
+import signal
 import subprocess
 import sys
 import time
@@ -288,3 +290,43 @@ def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
     assert [v["profile"] for v in stats["vehicles"]] == ["ideal", "ardupilot", "px4"]
     assert [v["mode"] for v in stats["vehicles"]][1] == 20
     assert stats["vehicles"][2]["nav_state"] == [4, 3]  # PX4 refused main mode 20: still AUTO_LOITER
+
+
+def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not_needed(tmp_path):
+    """Ctrl-C in flight ends the trajectory there and flies the payload back to its stand (disarming
+    in the air would drop it); the plant reports it landed, not crashed."""
+    with running_plant(tmp_path) as plant:
+        fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{plant.gcs_port}",
+                   "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "figure8", "--duration", "60", "-q",
+                   "--summary", str(tmp_path / "fly.json")]
+        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
+                sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
+                deadline = time.monotonic() + 90
+                while time.monotonic() < deadline and proc.poll() is None:
+                    time.sleep(0.01)
+                    sub.poll()
+                    if sub.payload is not None and sub.payload.header.phase == zenoh_link.PHASE_FLYING \
+                            and sub.payload.header.flight_time > 3.0:
+                        break
+                sub.close()
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        stats = plant.stop()
+    assert "interrupted: flying the payload back to its stand" in err, err[-3000:]
+    assert "trajectory ended at" in err and "disarming now" not in err, err[-3000:]
+    assert proc.returncode == 0 and "flight landed" in out, (out, err[-3000:])
+    assert stats["outcome"] == "landed", stats["outcome"]
+    assert stats["sim_time_s"] < 40, stats["sim_time_s"]  # well before the 60 s trajectory's end
+    # gcs fly's own summary: each vehicle's TIMESYNC round trips over the flight (loopback: well under 50 ms)
+    summary = json.loads((tmp_path / "fly.json").read_text())
+    assert summary["outcome"] == "landed" and "payload_position_rms_m" not in summary  # not flown to its end
+    for vid in ("1", "2", "3"):
+        clock = summary["vehicle_clocks"][vid]
+        assert clock["timesync_replies"] >= 10 and 0 < clock["round_trip_ms"]["p50"] < 50, clock
+        assert f"vehicle {vid}: TIMESYNC round trip p50" in out, out
