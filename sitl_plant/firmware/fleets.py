@@ -71,6 +71,7 @@ class FirmwareVehicle(Autopilot):
         self.relayed = 0
         self.spun_up = False  # set by the fleet: every rotor past its ESC's start (and the firmware's ramp done)
         self.turning_for_s = None  # time since every rotor first passed its ESC's start, this arming
+        self.rotors_started = np.zeros(MAX_ROTORS, dtype=bool)  # each rotor past its ESC's start once, this arming
         self.outputs_armed = False  # set by the fleet: its motor outputs say it is armed
         self.heartbeat_armed = False  # what its last HEARTBEAT said
         self._parser = mavlink.MAVLink(None)
@@ -314,8 +315,15 @@ class FirmwareFleet(Fleet):
         rotor_forces(self.frames, self.rotor_command, self.actuator, dt, self._thrust, self._moment)
         for row, autopilot in enumerate(self.autopilots):
             f = self.frames[row]
-            turning = bool(np.all(self.actuator[row, :f["rotors"]] > f["spin_min"]))
+            # Each rotor once at its ESC's start, not all at one step: an armed ESC keeps a started motor
+            # turning at idle. On the stand a firmware that has detected take-off winds its rate
+            # integrators up against the frozen attitude (PX4: "Takeoff detected" during the stand's
+            # hold; measured: two motors of two vehicles at PWM 1000 for good), and one rotor can sit
+            # at its minimum while the others pass their start.
+            autopilot.rotors_started[:f["rotors"]] |= self.actuator[row, :f["rotors"]] >= f["spin_min"]
+            turning = bool(np.all(autopilot.rotors_started[:f["rotors"]]))
             if not autopilot.outputs_armed:
+                autopilot.rotors_started[:] = False
                 autopilot.turning_for_s = None
             elif turning and autopilot.turning_for_s is None:
                 autopilot.turning_for_s = 0.0
@@ -523,9 +531,11 @@ class PX4FirmwareFleet(FirmwareFleet):
             return False
         f = self.frames[row]
         rotors = int(f["rotors"])
-        # PX4's motor outputs in [0, 1] (PWMSim: (pwm - 1000) / 1000) span the ESC's calibrated range
+        # PX4's motor outputs in [0, 1] (PWMSim: (pwm - 1000) / 1000) span the ESC's calibrated range.
+        # Armed, 0 is the range's bottom, PWM_MAIN_MIN: a real ESC idles there, turning without thrust
+        # (a motor commanded to zero by a saturated mixer keeps turning). Disarmed: stopped.
         u = np.clip(link.controls[:rotors], 0.0, 1.0)
-        self.actuator[row, :rotors] = np.where(link.armed & (u > 0.0), f["spin_min"] + u * (f["spin_max"] - f["spin_min"]), 0.0)
+        self.actuator[row, :rotors] = np.where(link.armed, f["spin_min"] + u * (f["spin_max"] - f["spin_min"]), 0.0)
         self.autopilots[row].outputs_armed = link.armed  # HIL_ACTUATOR_CONTROLS.mode bit 128
         return True
 
