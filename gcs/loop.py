@@ -39,6 +39,7 @@ from .clocks import ReferenceClock
 from .control import ControlError, Controller
 from .metrics import FlightLog, tracking_errors
 from .inputs import InputHealth, links_from_vehicles
+from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict
 from .setup import disarm_all, set_up, stream_rates
 from .trajectory import Hover, ReturnToRest, Then, named
@@ -327,6 +328,8 @@ class FlightLoop:
         self.attitude_lead_s = np.array([self.autopilots[v].attitude_lead_s if v in self.autopilots else (0.0,) * 3
                                          for v in self.ids])
         self.leading = bool(self.attitude_lead_s.any())
+        gains = config.system.controller_gains
+        self.integral = PositionIntegral(gains.k_x0, gains.k_i0)  # off (k_i0 = 0) unless the system asks
         self.period = 1.0 / config.control_rate_hz
         self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
@@ -463,16 +466,20 @@ class FlightLoop:
     def run(self) -> FlightResult:
         """Fly until the plant reports the payload landed or crashed.
 
-        Ctrl-C (SIGINT) once ends the trajectory where it is: the payload is flown back to its
-        stand and landed as at the trajectory's end (disarming in the air would drop it). Ctrl-C
-        again disarms at once, where the vehicles are.
+        Ctrl-C (SIGINT) once in flight ends the trajectory where it is: the payload is flown back to
+        its stand and landed as at the trajectory's end (disarming in the air would drop it). Ctrl-C
+        again, or before take-off, disarms at once, where the vehicles are.
         """
         outcome = None
         while outcome is None:
             try:
                 outcome = self._fly()
             except KeyboardInterrupt:
-                if self.return_requested or self.ending:
+                if self.last_phase != zenoh_link.PHASE_FLYING:
+                    outcome = "interrupted"
+                    log.warning("interrupted before take-off: disarming now (the payload is on its stand)")
+                    self._disarm_all()
+                elif self.return_requested or self.ending:
                     outcome = "interrupted"
                     log.warning("interrupted again: disarming now, where the vehicles are")
                     self._disarm_all()
@@ -729,6 +736,11 @@ class FlightLoop:
             else:
                 reference, feedforward = self.trajectory.at(t_ref), None
             lost_forces = self._estimate_lost_link_forces(now, reference) if self.ctrl.lost else None
+            tracked = reference  # what the flight is judged against; the law may be given a shifted one
+            if self.integral.active:
+                if phase == zenoh_link.PHASE_FLYING and not self.ctrl.lost:  # lost vehicles: the hold's own integral
+                    self.integral.update(now.x0 - reference.position, self.period)
+                reference = self.integral.apply(reference)
             cmd = self.ctrl.update(t_ref, state, reference, feedforward, lost_forces)
         except (StateError, ControlError) as exc:
             self.counts["control_errors"] += 1
@@ -760,7 +772,7 @@ class FlightLoop:
             upcoming = self.trajectory.at(upcoming_t)
             ff = self.ctrl.link_feedforward(upcoming) if self.ctrl.feedforward != "zero" else None
             self.ahead = (upcoming_t, upcoming, ff, self.trajectory)
-            at_t = reference if t_ref == t else self.trajectory.at(t)  # log against the reference of the state's own time
+            at_t = tracked if t_ref == t else self.trajectory.at(t)  # log against the reference of the state's own time
             self.rows.append(dict(t=t, x0=measured.x0, x0_des=at_t.position, R0=measured.R0, R0_des=at_t.attitude,
                                   q=measured.q, q_des=cmd.q_d, R=measured.R, R_des=cmd.attitude, thrust=cmd.thrust,
                                   moment=None, tension=link_sample.tension))

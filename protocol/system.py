@@ -50,7 +50,9 @@ class ControllerGains:
 
     ``k_x0, k_v0`` [1/s², 1/s] position and velocity of the payload (they multiply
     ``m0``); ``k_R0, k_Omega0`` [N·m, N·m·s] payload attitude; ``k_q, k_omega``
-    [1/s², 1/s] link direction.
+    [1/s², 1/s] link direction. ``k_i0`` [1/s³], optional (0: the paper's PD): integral action
+    on the payload position, for the constant forces real vehicles add (gcs/position_integral.py);
+    the payload's loop ``s³ + k_v0 s² + k_x0 s + k_i0`` is stable only for ``k_i0 < k_x0 k_v0``.
     """
 
     k_x0: float
@@ -59,10 +61,16 @@ class ControllerGains:
     k_Omega0: float
     k_q: float
     k_omega: float
+    k_i0: float = 0.0
 
     def __post_init__(self):
         for name in ("k_x0", "k_v0", "k_R0", "k_Omega0", "k_q", "k_omega"):
             _require_positive(f"controller.{name}", getattr(self, name))
+        if not (np.isfinite(self.k_i0) and self.k_i0 >= 0.0):
+            raise SystemConfigError("controller.k_i0", f"must be finite and >= 0, got {self.k_i0}")
+        if self.k_i0 >= self.k_x0 * self.k_v0:
+            raise SystemConfigError("controller.k_i0", f"{self.k_i0:g} >= k_x0 * k_v0 = {self.k_x0 * self.k_v0:g}: the "
+                                    "payload's position loop s^3 + k_v0 s^2 + k_x0 s + k_i0 would be unstable")
 
 
 @dataclass(frozen=True, slots=True)
@@ -377,8 +385,10 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             raise SystemConfigError("payload", "give inertia_kgm2 or box_m", source)
 
         ctrl = _table(doc, "controller", source)
+        optional = {"k_i0"}
         controller_gains = ControllerGains(
-            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__}
+            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__
+               if k not in optional or k in ctrl}
         )
         ap = _table(doc, "autopilot", source)
         attitude_gains = AttitudeGains(**{k: _number(ap, k, "autopilot", source) for k in AttitudeGains.__slots__})
