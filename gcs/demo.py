@@ -39,6 +39,7 @@ class DemoConfig:
     impair: str | None = None      # link impairment applied by the plant (simulated time)
     initial_position: tuple | None = None  # payload start, NED m (default: the plant's, the paper's)
     compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
+    trajectory: str = "figure8"    # or "hover": 0.5 m above the stand (gcs fly --trajectory)
 
 
 def run_demo(config: DemoConfig) -> dict:
@@ -46,7 +47,8 @@ def run_demo(config: DemoConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     stats_file = out / "plant_stats.json"
     fly_config = FlyConfig(
-        system=config.system, duration_s=config.duration_s, bind=("127.0.0.1", config.gcs_port),
+        system=config.system, trajectory=config.trajectory, duration_s=config.duration_s,
+        bind=("127.0.0.1", config.gcs_port),
         zenoh_connect=(), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
         progress=config.progress, compensate_s=compensation_s(config), lockstep=config.lockstep,
         # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and

@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from bench.firmware_hover import CLIMB_M, fly_hover
+from gcs.demo import DemoConfig, run_demo
 from protocol.mavlink_link import UdpEndpoint, gcs_heartbeat, mavlink
+from protocol.system import load_system
 from sitl_plant.firmware import ARDUCOPTER, PX4_DIR
 
 from .sitl_helpers import running_plant
@@ -106,3 +108,22 @@ def test_a_mixed_fleet_of_ardupilot_px4_and_an_emulated_vehicle(tmp_path):
     assert seen == {1: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 2: mavlink.MAV_AUTOPILOT_PX4,
                     3: mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA}, seen
     assert [f["kind"] for f in stats["firmware"]] == ["ardupilot", "px4"]
+
+
+@needs_px4
+def test_gcs_fly_sets_up_three_px4_firmwares_hovers_and_lands_them_disarmed(tmp_path):
+    """The ground controller as it is, against the real PX4: pre-arm setpoint stream, OFFBOARD,
+    arming, a hover 0.5 m over the stand, the return and the landing, disarmed (the figure-eight,
+    4 1/2 minutes here, is bench.paper_example's: README "Real firmware in the loop")."""
+    system = load_system("lee2014_px4")
+    summary = run_demo(DemoConfig(system=system, system_name="lee2014_px4", duration_s=8.0, lockstep=True,
+                                  out=tmp_path, plots=False, progress=False, plant_args=("--firmware", "px4"),
+                                  trajectory="hover"))
+    plant = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert summary["outcome"] == "landed", (summary["outcome"], summary["input_events"], plant["outcome"])
+    assert summary["control_errors"] == 0 and summary["setpoints_sent"] > 0
+    assert not any(v["armed"] for v in plant["vehicles"])
+    log = np.load(tmp_path / "states.npz")
+    held = (log["t"] >= 4.0) & (log["t"] <= 8.0)
+    error = np.linalg.norm(log["x0"][held] - log["x0_des"][held], axis=1)
+    assert np.sqrt(np.mean(error ** 2)) < 0.05, error.max()  # the px4 floor of issue 11
