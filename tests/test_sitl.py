@@ -28,10 +28,11 @@ HOVER_THROTTLE = SYSTEM.total_mass * SYSTEM.gravity / 3 / SYSTEM.max_thrust[0]
 
 
 @pytest.fixture(scope="module")
-def lockstep_demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    summary = run_demo(DemoConfig(system=SYSTEM, duration_s=20.0, lockstep=True, out=out, progress=False))
-    return out, summary
+def lockstep_demo(cold_lockstep_demo):
+    """`gcs demo --lockstep`, 20 s, from a cold cache (tests/conftest.py)."""
+    run, out = cold_lockstep_demo.run, cold_lockstep_demo.out
+    assert run.returncode == 0, run.stdout + run.stderr
+    return out, json.loads((out / "summary.json").read_text())
 
 
 def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):

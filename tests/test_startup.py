@@ -9,7 +9,6 @@ up: `make demo` failed before the flight (issue 16).
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -139,14 +138,9 @@ def test_a_plant_that_never_gets_ready_is_given_up_after_the_startup_timeout():
         _wait_for_everything(_config(connect_timeout_s=0.1, startup_timeout_s=0.5), links, inputs)
 
 
-def test_the_demo_flies_from_a_cold_numba_cache(tmp_path):
+def test_the_demo_flies_from_a_cold_numba_cache(cold_lockstep_demo):
     """`gcs demo` as a newcomer runs it on a fresh clone: nothing compiled yet, in either process."""
-    cache = tmp_path / "numba-cache"
-    cache.mkdir()
-    out = tmp_path / "run"
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-    run = subprocess.run([sys.executable, "-m", "gcs.cli", "demo", "--lockstep", "--duration", "2", "--no-plots",
-                          "--quiet", "--out", str(out)], env=env, capture_output=True, text=True, timeout=900)
+    run, out, cache = cold_lockstep_demo.run, cold_lockstep_demo.out, cold_lockstep_demo.cache
     plant_log = (out / "plant.log").read_text() if (out / "plant.log").exists() else ""
     assert run.returncode == 0, run.stdout + run.stderr + plant_log
     summary = json.loads((out / "summary.json").read_text())
