@@ -24,6 +24,7 @@ needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCo
 needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").exists(), reason=f"no PX4 SITL build at {PX4_DIR}")
 
 HOVER_S = 6.0
+KILL_AT_S = 4.0  # flight time at which a test kills vehicle 3's firmware
 
 
 def _assert_hovers(run):
@@ -43,15 +44,30 @@ def _assert_hovers(run):
 
 
 @needs_ardupilot
-def test_three_arducopters_carry_the_payload_and_two_lockstep_runs_agree_bit_for_bit():
+def test_three_arducopters_carry_the_payload_two_lockstep_runs_agree_bit_for_bit_and_a_dead_one_is_reported(tmp_path):
+    """Two runs, the second with vehicle 3's ArduCopter killed at KILL_AT_S of flight: bit for bit
+    until then, and then its death reported (its servo packets stop: the plant waits 2 s, then finds
+    the process gone) while the plant goes on. (One ArduCopter boot and arming is 20-60 s here.)"""
     first = fly_hover("ardupilot", hover_s=HOVER_S)
     _assert_hovers(first)
-    second = fly_hover("ardupilot", hover_s=HOVER_S)
-    _assert_hovers(second)
+    second = fly_hover("ardupilot", hover_s=HOVER_S, kill=(3, KILL_AT_S), workdir=tmp_path)
+    assert not second.timed_out, second.plant_log[-3000:]
     assert first.stats["flight_started_s"] == second.stats["flight_started_s"]
-    # Every payload sample of the flight, bit for bit: ArduPilot's SITL runs its whole loop in the
-    # plant's steps, and what the ground station sends reaches it on the same step every run.
-    np.testing.assert_array_equal(first.flight, second.flight)
+    # Every payload sample of the flight until the kill, bit for bit: ArduPilot's SITL runs its whole
+    # loop in the plant's steps, and what the ground station sends reaches it on the same step every run.
+    before = first.flight[first.flight[:, 1] < KILL_AT_S]
+    assert len(before) > 0.9 * KILL_AT_S / 0.005 and len(second.flight) >= len(before)
+    np.testing.assert_array_equal(before, second.flight[:len(before)])
+    _assert_death_reported(second, "ardupilot", KILL_AT_S, HOVER_S)
+
+
+def _assert_death_reported(run, kind, kill_at_s, hover_s):
+    assert f"vehicle 3: {kind}" in run.plant_log and "its rotors stop" in run.plant_log, run.plant_log[-3000:]
+    dead = {v["id"]: v["dead"] for v in run.stats["firmware"][0]["vehicles"]}
+    assert dead == {1: False, 2: False, 3: True}
+    # The plant kept its clock going: without vehicle 3's rotors the payload comes down, or the run ran out
+    fl = run.flight
+    assert fl[-1, 1] > kill_at_s + 0.2 and (run.stats["outcome"] == "crash" or fl[-1, 1] >= hover_s), run.summary()
 
 
 @needs_px4
@@ -69,18 +85,12 @@ def test_three_px4s_carry_the_payload_and_two_lockstep_runs_agree_closely():
     assert np.abs(first.flight[:m, 3:6] - second.flight[:m, 3:6]).max() < 0.15
 
 
-@pytest.mark.parametrize("kind", [pytest.param("ardupilot", marks=needs_ardupilot), pytest.param("px4", marks=needs_px4)])
-def test_a_firmware_that_dies_in_flight_is_reported_and_the_plant_goes_on(tmp_path, kind):
-    """ArduCopter's servo packets stop (the plant waits 2 s, then finds the process gone); PX4's TCP
-    connection closes."""
-    run = fly_hover(kind, hover_s=4.0, kill=(3, 1.0), workdir=tmp_path)
+@needs_px4
+def test_a_px4_that_dies_in_flight_is_reported_and_the_plant_goes_on(tmp_path):
+    """PX4's TCP connection closes (ArduCopter's death: in the bit-for-bit test above)."""
+    run = fly_hover("px4", hover_s=4.0, kill=(3, 1.0), workdir=tmp_path)
     assert not run.timed_out, run.plant_log[-3000:]
-    assert f"vehicle 3: {kind}" in run.plant_log and "its rotors stop" in run.plant_log, run.plant_log[-3000:]
-    dead = {v["id"]: v["dead"] for v in run.stats["firmware"][0]["vehicles"]}
-    assert dead == {1: False, 2: False, 3: True}
-    # The plant kept its clock going: without vehicle 3's rotors the payload comes down, or the run ran out
-    fl = run.flight
-    assert fl[-1, 1] > 1.2 and (run.stats["outcome"] == "crash" or fl[-1, 1] >= 4.0), run.summary()
+    _assert_death_reported(run, "px4", 1.0, 4.0)
 
 
 @needs_ardupilot
