@@ -385,12 +385,14 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             raise SystemConfigError("payload", "give inertia_kgm2 or box_m", source)
 
         ctrl = _table(doc, "controller", source)
+        _known_keys(ctrl, ControllerGains.__slots__, "controller", source)
         optional = {"k_i0"}
         controller_gains = ControllerGains(
             **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__
                if k not in optional or k in ctrl}
         )
         ap = _table(doc, "autopilot", source)
+        _known_keys(ap, AttitudeGains.__slots__, "autopilot", source)
         attitude_gains = AttitudeGains(**{k: _number(ap, k, "autopilot", source) for k in AttitudeGains.__slots__})
 
         defaults = doc.get("vehicle_defaults", {})
@@ -484,6 +486,13 @@ def _table(doc, key, source):
     if not isinstance(value, dict):
         raise SystemConfigError(key, f"missing table [{key}]", source)
     return value
+
+
+def _known_keys(table, known, where, source) -> None:
+    """A gain table's keys are all gains: a misspelled one (k_i0 as ki0) would be silently unused."""
+    unknown = sorted(set(table) - set(known))
+    if unknown:
+        raise SystemConfigError(where, f"unknown key(s) {unknown}; known: {list(known)}", source)
 
 
 def _get(table, key, where, source):

@@ -65,6 +65,9 @@ def _mutate(doc, path, value):
         (("vehicle_defaults", "yaw_reference"), [1.0, 1.0, 0.0], "yaw_reference", "unit vector"),
         (("controller", "k_q"), 0.0, "controller.k_q", "> 0"),
         (("payload", "box_m"), [1.0, -0.8, 0.2], "payload.box_m", "> 0"),
+        (("controller", "ki0"), 0.4, "controller", "unknown key\\(s\\) \\['ki0'\\]"),  # a misspelled k_i0
+        (("controller", "k_i0"), 16.0, "controller.k_i0", "unstable"),  # lee2014: k_x0 k_v0 = 16
+        (("autopilot", "k_r"), 8.0, "autopilot", "unknown key"),
     ],
 )
 def test_invalid_systems_name_the_field(doc, path, value, field, message):
