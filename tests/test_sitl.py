@@ -77,26 +77,29 @@ def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
 
 
 def test_lockstep_runs_are_deterministic_whatever_the_vehicles_clocks(tmp_path):
-    """Two runs with the same vehicle clocks, and a third whose vehicles booted at other times and
-    run at other rates: the ground controller maps each clock onto the plant's, so all three fly alike."""
+    """Two runs whose vehicles booted at different times and run at different rates: the ground
+    controller maps each clock onto the plant's, so both fly alike (which also makes two lockstep
+    runs reproducible: the clocks are the only thing that differs)."""
     runs = []
-    for k, seed in enumerate((0, 0, 5)):
+    for k, seed in enumerate((0, 5)):
         out = tmp_path / f"run{k}"
         run_demo(DemoConfig(system=SYSTEM, duration_s=3.0, lockstep=True, out=out, plots=False, progress=False,
                             plant_args=("--clock-seed", str(seed))))
         runs.append(np.load(out / "states.npz"))
-        if k == 2:
-            stamps = _attitude_stamps(out / "telemetry.tlog")
-    a, b, c = runs
-    for other in (b, c):
-        assert len(a["t"]) == len(other["t"])
-        np.testing.assert_array_equal(a["t"], other["t"])
-        for key in ("x0", "q", "R", "thrust"):
-            # Reproducible to round-off; not always bit for bit (numpy's summation order can vary).
-            np.testing.assert_allclose(a[key], other[key], rtol=1e-12, atol=1e-12, err_msg=key)
-    # The clocks were real: each vehicle's first attitude stamp is its own, and none is the plant's time.
+        stamps = _attitude_stamps(out / "telemetry.tlog")
+        if k == 0:
+            first_stamps = stamps
+    a, other = runs
+    assert len(a["t"]) == len(other["t"])
+    np.testing.assert_array_equal(a["t"], other["t"])
+    for key in ("x0", "q", "R", "thrust"):
+        # Reproducible to round-off; not always bit for bit (numpy's summation order can vary).
+        np.testing.assert_allclose(a[key], other[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    # The clocks were real: each vehicle's first attitude stamp is its own, and none is the plant's time,
+    # and the two runs' clocks differed.
     first = [stamps[v][0] for v in (1, 2, 3)]
     assert len(set(first)) == 3 and min(first) > 20_000, first
+    assert first != [first_stamps[v][0] for v in (1, 2, 3)]
 
 
 def _attitude_stamps(tlog) -> dict:
