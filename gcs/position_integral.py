@@ -44,9 +44,9 @@ class PositionIntegral:
     def update(self, error: np.ndarray, dt: float) -> None:
         """Integrate the payload position error ``x0 - x0d`` (m, NED) over ``dt`` s."""
         error = np.asarray(error, dtype=float)
-        if float(np.linalg.norm(error)) > INTEGRATE_WITHIN_M:
-            return
         size = float(np.linalg.norm(error))
+        if size > INTEGRATE_WITHIN_M:
+            return
         if size > CLIP_M:
             error = error * (CLIP_M / size)
         shift = self.shift + self.ratio * dt * error

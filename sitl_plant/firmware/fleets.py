@@ -69,9 +69,9 @@ class FirmwareVehicle(Autopilot):
         self._mode = 0
         self.forwarded = 0
         self.relayed = 0
-        self.spun_up = False  # set by the fleet: every rotor past its ESC's start (and the firmware's ramp done)
-        self.turning_for_s = None  # time since every rotor first passed its ESC's start, this arming
-        self.rotors_started = np.zeros(MAX_ROTORS, dtype=bool)  # each rotor past its ESC's start once, this arming
+        self.spun_up = False  # set by the fleet: every rotor started (and the firmware's ramp done)
+        self.turning_for_s = None  # time since the last of its rotors reached its ESC's start, this arming
+        self.rotors_started = np.zeros(MAX_ROTORS, dtype=bool)  # each rotor at its ESC's start once, this arming
         self.outputs_armed = False  # set by the fleet: its motor outputs say it is armed
         self.heartbeat_armed = False  # what its last HEARTBEAT said
         self._parser = mavlink.MAVLink(None)
@@ -531,9 +531,10 @@ class PX4FirmwareFleet(FirmwareFleet):
             return False
         f = self.frames[row]
         rotors = int(f["rotors"])
-        # PX4's motor outputs in [0, 1] (PWMSim: (pwm - 1000) / 1000) span the ESC's calibrated range.
-        # Armed, 0 is the range's bottom, PWM_MAIN_MIN: a real ESC idles there, turning without thrust
-        # (a motor commanded to zero by a saturated mixer keeps turning). Disarmed: stopped.
+        # PX4's motor outputs in [0, 1] (PWMSim: (pwm - 1000) / 1000) span the ESC's calibrated range;
+        # SimulatorMavlink::actuator_controls_from_outputs zeroes them when disarmed and sets mode bit
+        # 128 when armed. Armed, 0 is the range's bottom, PWM_MAIN_MIN: a real ESC idles there, turning
+        # without thrust (a motor commanded to zero by a saturated mixer keeps turning). Disarmed: stopped.
         u = np.clip(link.controls[:rotors], 0.0, 1.0)
         self.actuator[row, :rotors] = np.where(link.armed, f["spin_min"] + u * (f["spin_max"] - f["spin_min"]), 0.0)
         self.autopilots[row].outputs_armed = link.armed  # HIL_ACTUATOR_CONTROLS.mode bit 128
