@@ -62,14 +62,24 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
     fly_p.add_argument("--arm-timeout", type=float, default=60.0, metavar="S",
                        help="how long refused arming is retried, every second (default 60)")
+    fly_p.add_argument("--signing-key", default=None, metavar="FILE",
+                       help="MAVLink 2 signing key file (gcs keygen); default $PAYLOAD_SITL_SIGNING_KEY if set, else "
+                            "no signing. With a key, unsigned and wrongly signed telemetry is dropped (README: Security)")
+    fly_p.add_argument("--give-signing-key", action="store_true",
+                       help="send the vehicles the key (SETUP_SIGNING) before set-up; only over a link nobody else can read")
     fly_p.add_argument("--land-wait", type=float, default=10.0, metavar="S",
                        help="longest hold over the stand for the payload to settle before disarming (default 10)")
+
+    keygen = sub.add_parser("keygen", help="write a new MAVLink 2 signing key to a file only you can read")
+    keygen.add_argument("file", help="where to write it (refuses to overwrite)")
 
     demo = sub.add_parser("demo", help="start sitl-plant, fly the figure-eight, write a run folder")
     _common(demo)
     demo.add_argument("--lockstep", action="store_true", help="plant advances only when setpoints arrive (deterministic)")
     demo.add_argument("--out", default=None, help="run folder (default runs/<date-time>)")
     demo.add_argument("--no-plots", action="store_true")
+    demo.add_argument("--signing-key", default=None, metavar="FILE",
+                      help="sign MAVLink both ways with this key (gcs keygen); firmware is given it by SETUP_SIGNING")
     demo.add_argument("--impair", default=None,
                       help="link impairment, e.g. delay=20ms,jitter=5ms,loss=10%% (README: Link impairment)")
     demo.add_argument("--initial-position", type=float, nargs=3, default=None, metavar=("N", "E", "D"),
@@ -117,6 +127,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
                         format="gcs: %(message)s")
+    if args.command == "keygen":
+        return _keygen(args.file)
     try:
         system = load_system(args.system if args.command != "system" else args.name)
     except (ValueError, FileNotFoundError) as exc:
@@ -127,6 +139,7 @@ def main(argv=None) -> int:
         return 0
     from .loop import ConnectionTimeout
     from protocol.mavlink_link import PortInUseError
+    from protocol.mavlink_signing import SigningKeyError
 
     from .vehicles import VehicleError
 
@@ -139,6 +152,26 @@ def main(argv=None) -> int:
     except (ConnectionTimeout, VehicleError, PortInUseError) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 1
+    except SigningKeyError as exc:
+        print(f"gcs: {exc}", file=sys.stderr)
+        return 2
+
+
+def _keygen(path: str) -> int:
+    from protocol.mavlink_signing import key_id, new_key, write_key
+
+    key = new_key()
+    try:
+        write_key(path, key)
+    except FileExistsError:
+        print(f"gcs: {path} exists; a key is not overwritten (remove it first)", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"gcs: {path}: {exc.strerror}", file=sys.stderr)
+        return 2
+    print(f"signing key {key_id(key)} written to {path} (mode 600). Give the same file to sitl-plant and gcs "
+          "(--signing-key), or its contents as $PAYLOAD_SITL_SIGNING_KEY; README: Security")
+    return 0
 
 
 def _fly(args, system) -> int:
@@ -152,6 +185,7 @@ def _fly(args, system) -> int:
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
         arm_timeout_s=args.arm_timeout,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
+        signing_key_file=args.signing_key, give_signing_key=args.give_signing_key,
     ))
     if args.log_npz and result.log is not None:
         result.log.save_npz(args.log_npz)
@@ -234,7 +268,7 @@ def _demo(args, system) -> int:
     summary = run_demo(DemoConfig(system=system, system_name=args.system, duration_s=args.duration,
                                   lockstep=args.lockstep, out=out, plots=not args.no_plots,
                                   feedforward=args.feedforward, progress=not args.quiet, impair=args.impair,
-                                  initial_position=args.initial_position,
+                                  initial_position=args.initial_position, signing_key_file=args.signing_key,
                                   plant_args=(*(("--autopilot", args.autopilot) if args.autopilot else ()),
                                               *(("--firmware", args.firmware) if args.firmware else ())),
                                   compensate_s=None if args.compensate is None else args.compensate / 1e3))

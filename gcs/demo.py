@@ -40,6 +40,7 @@ class DemoConfig:
     initial_position: tuple | None = None  # payload start, NED m (default: the plant's, the paper's)
     compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
     trajectory: str = "figure8"    # or "hover": 0.5 m above the stand (gcs fly --trajectory)
+    signing_key_file: str | None = None  # sign both ways with this key; real firmware is given it (SETUP_SIGNING)
 
 
 def run_demo(config: DemoConfig) -> dict:
@@ -55,6 +56,10 @@ def run_demo(config: DemoConfig) -> dict:
         # keeps the run exact and deterministic; in real time a control period is all there is.
         input_wait_s=LOCKSTEP_INPUT_WAIT_S if config.lockstep else FlyConfig.input_wait_s,
         attitude_wait_s=LOCKSTEP_ATTITUDE_WAIT_S if config.lockstep else None,
+        # The plant's emulated vehicles read the key file; a firmware is given the key over its
+        # serial0, the link a USB cable would be.
+        signing_key_file=config.signing_key_file,
+        give_signing_key=config.signing_key_file is not None and "--firmware" in config.plant_args,
     )
     # No port is chosen free and handed on: the ground station binds its own UDP port first and
     # the plant is pointed at it, the vehicles bind any free port (the ground station learns them
@@ -72,6 +77,8 @@ def run_demo(config: DemoConfig) -> dict:
                 cmd += ["--impair", config.impair]
             if config.initial_position is not None:
                 cmd += ["--initial-position", *(str(v) for v in config.initial_position)]
+            if config.signing_key_file is not None:
+                cmd += ["--signing-key", str(config.signing_key_file)]
             with open(out / "plant.log", "w") as plant_log:
                 plant = subprocess.Popen(cmd, stdout=plant_log, stderr=subprocess.STDOUT)
                 try:

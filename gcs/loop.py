@@ -32,6 +32,7 @@ from protocol import zenoh_link
 from protocol.errors import StateError
 from protocol.geometry import so3_exp
 from protocol.mavlink_link import TlogWriter
+from protocol.mavlink_signing import KEY_ENV, Signing, SigningKeyError, load_key, timestamp_store_for
 from protocol.state import SystemState
 from protocol.system import System, allocation_rank, normalized_from_thrust
 
@@ -41,7 +42,7 @@ from .metrics import FlightLog, tracking_errors
 from .inputs import InputHealth, links_from_vehicles
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict
-from .setup import disarm_all, set_up, stream_rates
+from .setup import disarm_all, give_signing_key, set_up, stream_rates
 from .trajectory import Hover, ReturnToRest, Then, named
 from .vehicles import VehicleError, VehicleLinks
 
@@ -128,6 +129,8 @@ class FlyConfig:
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
     arm_timeout_s: float = 60.0    # how long refused arming is retried (ArduCopter SITL: ~20 s of pre-arm failures)
+    signing_key_file: str | None = None  # MAVLink 2 signing key (protocol.mavlink_signing); None: $PAYLOAD_SITL_SIGNING_KEY or none
+    give_signing_key: bool = False  # send the vehicles the key (SETUP_SIGNING) before set-up: over a trusted link only
 
 
 @dataclass
@@ -195,7 +198,8 @@ class GroundStation:
         try:
             self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
             self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog,
-                                      ReferenceClock(self.inputs, config.lockstep), connections=s.connections)
+                                      ReferenceClock(self.inputs, config.lockstep), connections=s.connections,
+                                      signing=flight_signing(config))
         except Exception:
             self.session.close()
             raise
@@ -214,6 +218,8 @@ class GroundStation:
         # takes tens of seconds, which armed vehicles would spend waiting for setpoints.
         ctrl = Controller(self.config.system, feedforward=self.config.feedforward)
         _wait_for_everything(self.config, self.links, self.inputs, plant_gone)
+        if self.config.give_signing_key:
+            give_signing_key(self.links, list(self.links.vehicles))
         found = set_up(self.links, self.config.system.autopilots, self.config.control_rate_hz, self.config.arm_timeout_s)
         return FlightLoop(self.config, self.links, self.inputs, ctrl, found).run()
 
@@ -229,6 +235,21 @@ class GroundStation:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def flight_signing(config: FlyConfig) -> Signing | None:
+    """The flight's signing (None without a key). Giving the vehicles the key, their unsigned
+    telemetry is taken until each signs (:func:`gcs.setup.give_signing_key`)."""
+    key = load_key(config.signing_key_file)
+    if key is None:
+        if config.give_signing_key:
+            raise SigningKeyError(f"--give-signing-key: no key (--signing-key FILE or ${KEY_ENV})")
+        return None
+    signing = Signing(key, timestamp_store_for(config.signing_key_file, "gcs"))
+    if config.give_signing_key:
+        signing.unsigned_until_signed = {int(v) for v in config.system.vehicle_ids}
+    log.info("MAVLink signing on (key %s)", signing.id)
+    return signing
 
 
 def fly(config: FlyConfig) -> FlightResult:
@@ -798,7 +819,7 @@ class FlightLoop:
             slack_command_cycles=c["slack"],
             control_errors=c["control_errors"],
             bad_zenoh_samples=self.inputs.bad_samples,
-            bad_datagrams=self.links.endpoint.counters.bad_datagrams,
+            bad_datagrams=self.links.bad_datagrams,
             compute_ms=pct(self.compute),
             input_wait_ms=pct(self.input_wait),
             timeline=self.timeline,
@@ -811,5 +832,7 @@ class FlightLoop:
                       # packets with a vehicle's id from a connection or address not its own, dropped
                       "foreign_packets": {vid: v.foreign_packets for vid, v in zip(self.ids, self.vehicles)},
                       "foreign_sources": [[sysid, where, count] for (sysid, where), count
-                                          in self.links.foreign_sources.items()]},
+                                          in self.links.foreign_sources.items()],
+                      # telemetry dropped for its signature (unsigned, wrong key, replayed), by kind
+                      "signing": self.links.signing.report() if self.links.signing is not None else None},
         )

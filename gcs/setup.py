@@ -2,6 +2,7 @@
 
 The sequence, for every vehicle, each step confirmed before the next:
 
+0. with ``--give-signing-key``, the signing key (SETUP_SIGNING), until the vehicle signs with it;
 1. its autopilot, from its HEARTBEAT, checked against the system description (:mod:`.autopilots`);
 2. the streams the controller needs (SET_MESSAGE_INTERVAL, acknowledged);
 3. the autopilot's parameters read, set and verified (ArduPilot: GUID_OPTIONS, ATC_ANGLE_BOOST,
@@ -42,12 +43,31 @@ POSITION_RATE_HZ = 50.0
 # HEARTBEAT that confirms the mode) as much.
 PRESTREAM_S = 1.5
 ARM_RETRY_S = 1.0
+SIGNING_START_TIMEOUT_S = 5.0
 
 
 def stream_rates(control_rate_hz: float) -> dict[int, float]:
     """What the controller reads: each vehicle's attitude and rates every cycle, its position for monitoring."""
     return {mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: control_rate_hz,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: POSITION_RATE_HZ}
+
+
+def give_signing_key(links: VehicleLinks, ids, timeout_s: float = SIGNING_START_TIMEOUT_S) -> None:
+    """Before step 1, with ``gcs fly --give-signing-key``: each vehicle is sent the key (SETUP_SIGNING,
+    resent every second) until its messages arrive signed with it; VehicleError naming the vehicles
+    that never sign. ArduPilot takes the key only disarmed (``GCS_MAVLINK::handle_setup_signing``)."""
+    waiting = [vid for vid in ids if vid in links.signing.unsigned_until_signed]
+    deadline = time.monotonic() + timeout_s
+    while waiting:
+        for vid in waiting:
+            links.send_signing_key(vid)
+        _serve(links, min(1.0, max(0.0, deadline - time.monotonic())))
+        waiting = [vid for vid in waiting if vid in links.signing.unsigned_until_signed]
+        if waiting and time.monotonic() >= deadline:
+            raise VehicleError(f"vehicle(s) {waiting} sent no signed message within {timeout_s:g} s of being given "
+                               "the key (SETUP_SIGNING): armed, a firmware without signing, or the key lost on the way; "
+                               "no vehicle is armed")
+    log.info("vehicles %s sign with key %s", list(ids), links.signing.id)
 
 
 def identify(links: VehicleLinks, declared) -> dict[int, Autopilot]:

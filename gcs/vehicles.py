@@ -124,7 +124,7 @@ class VehicleLinks:
     """
 
     def __init__(self, vehicle_ids, bind=("127.0.0.1", 14550), tlog: TlogWriter | None = None,
-                 reference: ReferenceClock | None = None, connections=None):
+                 reference: ReferenceClock | None = None, connections=None, signing=None):
         ids = [int(v) for v in vehicle_ids]
         self.vehicles = {vid: VehicleTelemetry(vid) for vid in ids}
         specs = _per_vehicle(ids, connections)
@@ -152,6 +152,11 @@ class VehicleLinks:
             for c in self.connections:
                 c.transport.close()
             raise
+        # Signed: every connection with a link id of its own (its index), one stream table for all.
+        self.signing = signing
+        if signing is not None:
+            for link_id, c in enumerate(self.connections):
+                c.transport.use_signing(signing, link_id)
         # What code written for one socket reads (its address, counters, encoder): the --bind socket,
         # or the first vehicle's connection when no vehicle is on it. Totals over every connection:
         # bad_datagrams; each one's: connection_of(vid).transport.counters.
@@ -353,6 +358,19 @@ class VehicleLinks:
             return
         transport.send(message, address)
 
+    def send_signing_key(self, system_id: int) -> None:
+        """Give vehicle ``system_id`` our signing key (SETUP_SIGNING, as MAVProxy's ``signing setup``
+        does): it then signs what it sends and, on every link but its USB one (ArduPilot's channel 0),
+        takes only signed messages. The key travels in clear: send it only over a link nobody else
+        can read (USB, loopback). Kept out of the tlog."""
+        if self.signing is None:
+            raise VehicleError("no signing key configured to give the vehicles")
+        transport = self._route[system_id].transport
+        address = self.vehicles[system_id].address
+        message = mavlink.MAVLink_setup_signing_message(system_id, AUTOPILOT_COMPONENT_ID, list(self.signing.key),
+                                                        self.signing.newest())
+        transport.send_raw(transport.pack(message), address, record=False)
+
     def _arrival_ms(self, arrival_ns: int) -> int:
         """The reference time of an arrival: a sample's time for a vehicle whose clock is not mapped
         (the best there is for one that does not answer TIMESYNC)."""
@@ -515,9 +533,9 @@ class VehicleLinks:
         # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
         # the packing of the others' (each send also wakes the receiver, which takes a while here).
         # Each is packed by its own connection's encoder (MAVLink sequence numbers are per link).
-        packets = [attitude_target(self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i],
-                                   throttle[i], 0 if type_masks is None else type_masks[i]
-                                   ).pack(self._route[vid].transport.encoder)
+        packets = [self._route[vid].transport.pack(attitude_target(
+                       self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i], throttle[i],
+                       0 if type_masks is None else type_masks[i]))
                    for i, vid in enumerate(system_ids)]
         for vid, data in zip(system_ids, packets):
             transport, address = self._route[vid].transport, self.vehicles[vid].address
@@ -532,6 +550,8 @@ class VehicleLinks:
         return clock.boot_ms(reference_ms) if clock.synced else reference_ms
 
     def close(self):
+        if self.signing is not None:
+            self.signing.save()  # the timestamps used, for the next flight to start past them
         for connection in self.connections:
             connection.transport.close()
         if self._poller is not None:

@@ -28,8 +28,8 @@ import time
 from dataclasses import dataclass
 
 from .mavlink_link import (
-    PortInUseError, ReceivedMessage, StreamCounters, StreamDecoder, TlogWriter, UdpEndpoint, decode_datagram,
-    new_encoder, new_parser,
+    MavlinkTransport, PortInUseError, ReceivedMessage, StreamCounters, StreamDecoder, TlogWriter, UdpEndpoint,
+    decode_datagram, new_encoder, new_parser,
 )
 
 log = logging.getLogger("mavlink")
@@ -169,7 +169,7 @@ def _mavutil():
         return mavutil
 
 
-class MavutilConnection:
+class MavutilConnection(MavlinkTransport):
     """One udpout, tcp, tcpin or serial connection, opened by pymavlink's mavutil, that never blocks.
 
     mavutil opens it (``mavutil.mavlink_connection`` for the network kinds, ``mavutil.mavserial`` for a
@@ -400,7 +400,7 @@ class MavutilConnection:
             except Exception as exc:  # OSError, serial.SerialException (a radio unplugged): never into the loop
                 self._lost(_reason(exc))
                 break
-        return out
+        return self._admitted(out)
 
     def _read_stream(self) -> bytes | None:
         """What is waiting (b"" if nothing), None at end of stream."""
@@ -412,12 +412,9 @@ class MavutilConnection:
             return b""
         return data if data else None
 
-    def send(self, message, address=None) -> bytes:
-        return self.send_raw(message.pack(self.encoder), address)
-
-    def send_raw(self, data: bytes, address=None) -> bytes:
+    def send_raw(self, data: bytes, address=None, record: bool = True) -> bytes:
         """Send a packed message to the connection's peer (``address`` is not used: there is one)."""
-        if self.tlog is not None:
+        if self.tlog is not None and record:
             self.tlog.write(data)
         if self._io is None:
             self.counters.send_errors += 1

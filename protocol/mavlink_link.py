@@ -91,7 +91,39 @@ class PortInUseError(OSError):
     """A UDP endpoint could not bind its address; the message names it."""
 
 
-class UdpEndpoint:
+class MavlinkTransport:
+    """What every connection does alike: pack with its encoder, and sign and check signatures once
+    :meth:`use_signing` is called (:mod:`.mavlink_signing`). Subclasses set ``encoder``, implement
+    ``send_raw`` and pass what they decode through :meth:`_admitted`."""
+
+    encoder: mavlink.MAVLink
+    signing = None  # a protocol.mavlink_signing.Signing, or None: nothing signed, nothing checked
+
+    def use_signing(self, signing, link_id: int) -> None:
+        """Sign everything sent from now on with ``link_id``, and take only frames ``signing`` admits."""
+        signing.sign_with(self.encoder, link_id)
+        self.signing = signing
+
+    def pack(self, message) -> bytes:
+        """``message`` as this connection sends it (signed, when signing is on)."""
+        if self.signing is not None:
+            self.signing.before_send(self.encoder)
+        return message.pack(self.encoder)
+
+    def send(self, message, address=None) -> bytes:
+        return self.send_raw(self.pack(message), address)
+
+    def send_raw(self, data: bytes, address=None, record: bool = True) -> bytes:
+        """Send an already packed message; ``record=False`` keeps it out of the tlog (a signing key)."""
+        raise NotImplementedError
+
+    def _admitted(self, received: list["ReceivedMessage"]) -> list["ReceivedMessage"]:
+        if self.signing is None or not received:
+            return received
+        return [rx for rx in received if self.signing.admit(rx.message, rx.raw)]
+
+
+class UdpEndpoint(MavlinkTransport):
     """One non-blocking UDP socket speaking MAVLink 2.
 
     ``receive()`` drains the socket; each datagram is decoded on its own. Every
@@ -121,16 +153,12 @@ class UdpEndpoint:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def send(self, message, address: tuple[str, int]) -> bytes:
-        return self.send_raw(message.pack(self.encoder), address)
-
-    def send_raw(self, data: bytes, address: tuple[str, int]) -> bytes:
-        """Send an already packed message (see ``message.pack(endpoint.encoder)``)."""
+    def send_raw(self, data: bytes, address: tuple[str, int], record: bool = True) -> bytes:
         try:
             self.sock.sendto(data, address)
         except OSError:
             self.counters.send_errors += 1
-        if self.tlog is not None:
+        if self.tlog is not None and record:
             self.tlog.write(data)
         return data
 
@@ -141,8 +169,9 @@ class UdpEndpoint:
         return [self.sock.fileno()]
 
     def decode(self, data: bytes, address, arrival_ns: int) -> list[ReceivedMessage]:
-        """Decode one datagram; invalid content is counted and yields nothing."""
-        return decode_datagram(self._parser, self.counters, self.tlog, data, address, arrival_ns)
+        """Decode one datagram; invalid content is counted and yields nothing, and so do frames
+        whose signature is refused (counted by the signing)."""
+        return self._admitted(decode_datagram(self._parser, self.counters, self.tlog, data, address, arrival_ns))
 
     def receive(self) -> list[ReceivedMessage]:
         out = []

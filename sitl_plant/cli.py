@@ -8,12 +8,14 @@ import sys
 
 
 from protocol.mavlink_link import DEFAULT_GCS_PORT, PortInUseError
+from protocol.mavlink_signing import KEY_ENV, SigningKeyError, load_key
 from protocol.state import resting_state
 from protocol.system import load_system
 from protocol import zenoh_link
 
 from .firmware import parse_firmware
 from .firmware.fleets import FirmwareFailed
+from .link_guard import DEFAULT_GCS_SYSTEM_ID
 from .server import PlantConfig, run
 
 
@@ -53,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="keep the firmwares' working directories (parameters, logs) here (default: a temporary one)")
     p.add_argument("--clock-seed", type=int, default=0,
                    help="seed of the vehicles' own boot clock offsets and drifts (default 0)")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help=f"MAVLink 2 signing key file (gcs keygen); default ${KEY_ENV} if set, else no signing. "
+                        "With a key, unsigned and wrongly signed messages are dropped (README: Security)")
+    p.add_argument("--gcs-sysid", type=int, default=DEFAULT_GCS_SYSTEM_ID,
+                   help="system id of the ground station the vehicles obey (ArduPilot MAV_GCS_SYSID, default %(default)s)")
+    p.add_argument("--any-sender", action="store_true",
+                   help="take MAVLink from any system id, as ArduPilot does with MAV_OPTIONS bit 0 clear (its default)")
     p.add_argument("--stats-file", default=None, help="write counters and latency statistics here on exit (JSON)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
     p.add_argument("-v", "--verbose", action="store_true")
@@ -115,6 +124,9 @@ def main(argv=None) -> int:
         clock_seed=args.clock_seed,
         firmware=firmware,
         firmware_dir=args.firmware_dir,
+        signing_key_file=args.signing_key,
+        gcs_system_id=args.gcs_sysid,
+        enforce_gcs_system_id=not args.any_sender,
     )
     try:
         from protocol.impairment import parse
@@ -123,9 +135,13 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"sitl-plant: --impair {exc}", file=sys.stderr)
         return 2
+    if not 1 <= args.gcs_sysid <= 255:
+        print(f"sitl-plant: --gcs-sysid {args.gcs_sysid}: a MAVLink system id is 1-255", file=sys.stderr)
+        return 2
     try:
+        load_key(args.signing_key)  # a bad key is refused here, before anything starts
         return run(config)
-    except (PortInUseError, FirmwareFailed) as exc:
+    except (PortInUseError, FirmwareFailed, SigningKeyError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
 from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
+from protocol.mavlink_signing import Signing, key_id, load_key, timestamp_store_for
 from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
 from protocol.system import System
 from protocol import impairment, zenoh_link
@@ -48,6 +49,7 @@ from .autopilots.base import (
 from .clock import vehicle_clocks
 from .firmware.fleets import FLEETS as FIRMWARE_FLEETS, FirmwareFailed, FirmwareFleet, sensor_frame
 from .integrator import CompiledPlant
+from .link_guard import DEFAULT_GCS_SYSTEM_ID, LinkGuard
 
 log = logging.getLogger("sitl_plant")
 
@@ -86,6 +88,9 @@ class PlantConfig:
     clock_seed: int = 0                              # the vehicles' boot clock offsets and drifts (see .clock)
     firmware: tuple = ()                             # per vehicle: a firmware.FirmwareSpec (real firmware) or None
     firmware_dir: str | None = None                  # keep the firmwares' working directories and logs here
+    signing_key_file: str | None = None              # MAVLink 2 signing key (protocol.mavlink_signing); None: $PAYLOAD_SITL_SIGNING_KEY or none
+    gcs_system_id: int = DEFAULT_GCS_SYSTEM_ID       # whose commands the vehicles take (MAV_GCS_SYSID)
+    enforce_gcs_system_id: bool = True               # MAV_OPTIONS bit 0: drop every other sender's (link_guard)
 
 
 @dataclass
@@ -143,6 +148,19 @@ class PlantServer:
         ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
         self.endpoints = [UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]), AUTOPILOT_COMPONENT_ID)
                           for i in range(n)]
+        # Signatures and senders are checked for the emulated vehicles; a firmware checks its own.
+        # Each vehicle is an autopilot of its own, with its own stream table; its link id is its index.
+        key = load_key(config.signing_key_file)
+        store = timestamp_store_for(config.signing_key_file, "plant") if key else None
+        self.signings = [None if key is None or i in on_firmware else Signing(key, store) for i in range(n)]
+        for i, signing in enumerate(self.signings):
+            if signing is not None:
+                self.endpoints[i].use_signing(signing, link_id=i)
+        if key is not None:
+            log.info("MAVLink signing on (key %s)", key_id(key))
+        self.guards = [None if i in on_firmware else
+                       LinkGuard(int(s.vehicle_ids[i]), config.gcs_system_id, config.enforce_gcs_system_id)
+                       for i in range(n)]
         self.phase = zenoh_link.PHASE_HELD
         self.sim_time = 0.0
         self.flight_start = None
@@ -226,6 +244,9 @@ class PlantServer:
             raise
         finally:
             self._stop.set()
+            for signing in self.signings:
+                if signing is not None:
+                    signing.save()
             session.close()
             for e in self.endpoints:
                 e.close()
@@ -266,7 +287,10 @@ class PlantServer:
             if from_firmware:
                 self._relay_from_firmware(i, data, address)
                 continue
+            guard = self.guards[i]
             for rx in self.endpoints[i].decode(data, address, arrival_ns):
+                if guard is not None and not guard.admit(rx):
+                    continue
                 if rx.message.get_type() == "SET_ATTITUDE_TARGET":
                     stamp = self._answered_tick(i, rx.message)
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
@@ -307,9 +331,13 @@ class PlantServer:
         msg = rx.message
         if not vehicle.addressed_to_us(msg):
             return  # for another vehicle or component: each autopilot has its own rules
-        vehicle.gcs_address = rx.address
-        before = vehicle.accepted
-        vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, m.pack(self.endpoints[i].encoder), a))
+        guard = self.guards[i]
+        if guard is None or guard.may_redirect_telemetry(rx):
+            vehicle.gcs_address = rx.address
+        before, armed_before = vehicle.accepted, vehicle.armed
+        vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, self.endpoints[i].pack(m), a))
+        if guard is not None:
+            guard.handled(rx, armed_before, vehicle.armed)
         if vehicle.accepted > before:
             self._record_latency(vehicle, rx.arrival_ns)
 
@@ -504,6 +532,7 @@ class PlantServer:
                 self._flight_start_step = self._step_index
                 self.stats.flight_started_s = self.sim_time
                 self.stats.release_thrust_ratio = float(self._thrust.sum() / (self.system.total_mass * self.system.gravity))
+                log.info("flight started at t=%.3f s", self.sim_time)
                 self._broadcast(mavlink.MAV_SEVERITY_NOTICE, f"flight started at t={self.sim_time:.3f}s")
             return
         if self.phase != zenoh_link.PHASE_FLYING:
@@ -560,7 +589,7 @@ class PlantServer:
         for i, v in enumerate(self.vehicles):
             if self._is_firmware(i):
                 continue  # its MAVLink is the firmware's own: the plant adds nothing in its name
-            self._send(i, statustext(severity, text).pack(self.endpoints[i].encoder), v.gcs_address or self.config.gcs_address)
+            self._send(i, self.endpoints[i].pack(statustext(severity, text)), v.gcs_address or self.config.gcs_address)
 
     # -- outgoing telemetry ----------------------------------------------------------
 
@@ -586,8 +615,8 @@ class PlantServer:
         quats = rotation_to_quaternion(st.R)
         addresses = [v.gcs_address or self.config.gcs_address for v in self.vehicles]
         boot_ms = [v.clock.boot_ms(self.sim_time) for v in self.vehicles]
-        attitude = [(i, mavlink.MAVLink_attitude_quaternion_message(boot_ms[i], *quats[i], *st.Omega[i]).pack(
-            self.endpoints[i].encoder), addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
+        attitude = [(i, self.endpoints[i].pack(mavlink.MAVLink_attitude_quaternion_message(boot_ms[i], *quats[i], *st.Omega[i])),
+                     addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         for i, data, address in attitude:  # the ground controller's inputs first
@@ -600,9 +629,11 @@ class PlantServer:
         xi = vehicle_positions(s.attach, s.link_length, st)
         vi = vehicle_velocities(s.attach, s.link_length, st)
         for i, v in enumerate(self.vehicles):
-            address, enc = addresses[i], self.endpoints[i].encoder
-            send = lambda m, i=i, a=address, enc=enc: self._send(i, m.pack(enc), a)
+            address, endpoint = addresses[i], self.endpoints[i]
+            send = lambda m, i=i, a=address, endpoint=endpoint: self._send(i, endpoint.pack(m), a)
             v.update(self.sim_time, send)
+            if self.guards[i] is not None and not v.armed:
+                self.guards[i].vehicle_disarmed()  # landed or a failsafe: nobody flies it now
             if self._due(i, LOCAL_POSITION_NED_ID):
                 send(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i]))
             if self._due(i, ATTITUDE_TARGET_ID) and (target := v.attitude_target(boot_ms[i])) is not None:
@@ -662,7 +693,9 @@ class PlantServer:
             "physics_step_ms": _percentiles(self._step_ns, 1e-6),
             "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
             "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
-            "vehicles": [{**v.report(), "bad_datagrams": self.endpoints[i].counters.bad_datagrams}
+            "vehicles": [{**v.report(), "bad_datagrams": self.endpoints[i].counters.bad_datagrams,
+                          **({"link_guard": self.guards[i].report()} if self.guards[i] is not None else {}),
+                          **({"signing": self.signings[i].report()} if self.signings[i] is not None else {})}
                          for i, v in enumerate(self.vehicles)],
             "firmware": [fleet.report() for fleet in self.firmware_fleets],
         }

@@ -1,0 +1,122 @@
+"""Layer 5: hostile senders during a flight. MAVLink 2 signing, the plant's sender checks (README: Security)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from gcs.demo import DemoConfig, run_demo
+from gcs.metrics import FlightLog, tracking_errors
+from protocol.mavlink_link import mavlink
+from protocol.mavlink_signing import write_key
+from protocol.system import load_system
+
+from .hostile import Hostile, commanding_messages, encoder, signed_frames_in_tlog
+
+SYSTEM = load_system("lee2014")
+START = (0.0, 4.2, -0.5)  # the figure-eight's own start
+KEY = bytes(range(40, 72))
+WRONG_KEY = bytes(range(41, 73))
+KINDS = ("COMMAND_LONG", "SET_MODE", "PARAM_SET", "SET_ATTITUDE_TARGET")
+
+
+def _fly(out, duration_s, **kw):
+    return run_demo(DemoConfig(system=SYSTEM, duration_s=duration_s, lockstep=True, out=out, plots=False,
+                               progress=False, initial_position=START, **kw))
+
+
+def _tracking_rms(out) -> float:
+    """The payload's RMS position error over [6, 12] s, past the take-off from rest. Measured 2026-12-17:
+    0.126 mm without any hostile sender, and the attacked lockstep flights identical to it in every
+    digit (RMS over [2, 12] s 0.02689016500699277 m in both)."""
+    return tracking_errors(FlightLog.load_npz(out / "states.npz"), 6.0, 12.0).payload_position_rms_m
+
+
+def _rejected(plant: dict, what: str, verdict: str) -> dict:
+    """Counts over every vehicle of ``plant_stats.json``: ``what`` is "signing" or "link_guard"."""
+    total: dict[str, int] = {}
+    for v in plant["vehicles"]:
+        for kind, count in v[what]["refused" if what == "link_guard" else "rejected"].get(verdict, {}).items():
+            total[kind] = total.get(kind, 0) + count
+    return total
+
+
+def test_with_signing_a_third_sockets_unsigned_forged_and_replayed_packets_are_all_rejected(tmp_path):
+    """1,000 unsigned and 1,000 wrongly signed commands and setpoints (spoofing the ground station's
+    system id) at the vehicles, 500 + 500 forged attitudes of vehicle 1 at the ground station, and 20
+    of the ground station's own signed setpoints replayed: all rejected and counted by kind, and the
+    flight is the one it would have been."""
+    key_file = tmp_path / "key"
+    write_key(key_file, KEY)
+    out = tmp_path / "run"
+    replayed = []
+
+    def attack(h: Hostile) -> None:
+        plain, forged = encoder(), encoder(key=WRONG_KEY, link_id=0)
+        for n in range(250):
+            for message in commanding_messages(target=1 + (n % 3)):
+                h.send(message, plain, h.vehicles[n % 3])
+                h.send(message, forged, h.vehicles[n % 3])
+            if n % 50 == 0:
+                time.sleep(0.05)  # spread over the flight
+        fake = mavlink.MAVLink_attitude_quaternion_message(0, 0.9, 0.43, 0.0, 0.0, 3.0, 0.0, 0.0)
+        vehicle_1, forged_1 = encoder(1, 1), encoder(1, 1, key=WRONG_KEY)
+        for n in range(500):  # paced: a burst would overflow the ground station's socket buffer
+            h.send(fake, vehicle_1, h.gcs)
+            h.send(fake, forged_1, h.gcs, pace_s=0.002 if n % 10 == 9 else 0.0)
+        captured = []
+        while len(captured) < 20:  # the ground station's tlog is written in batches
+            captured = signed_frames_in_tlog(out / "telemetry.tlog", mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET)
+            time.sleep(0.05)
+        for frame in captured[-20:]:
+            target = frame[10 + 36]  # SET_ATTITUDE_TARGET's target_system: after time_boot_ms, q, rates, thrust
+            h.send_raw(frame, h.vehicles[target - 1])
+            replayed.append(target)
+
+    hostile = Hostile(out, attack)
+    hostile.start()
+    summary = _fly(out, 12.0, signing_key_file=str(key_file))
+    hostile.finish()
+    plant = json.loads((out / "plant_stats.json").read_text())
+    assert summary["outcome"] == "landed", summary
+    assert _tracking_rms(out) <= 5e-4
+    assert summary["setpoints_accepted"] == summary["setpoints_sent"], summary  # only ours, every one of ours
+    assert summary["lockstep_timeouts"] == 0
+    assert _rejected(plant, "signing", "unsigned") == {kind: 250 for kind in KINDS}
+    assert _rejected(plant, "signing", "bad signature") == {kind: 250 for kind in KINDS}
+    assert _rejected(plant, "signing", "replayed") == {"SET_ATTITUDE_TARGET": 20}, plant["vehicles"]
+    assert len(replayed) == 20 and all(v["armed"] is False for v in plant["vehicles"])  # disarmed by us, at the end
+    gcs = summary["input_counters"]["signing"]
+    assert gcs["rejected"] == {"unsigned": {"ATTITUDE_QUATERNION": 500}, "bad signature": {"ATTITUDE_QUATERNION": 500}}
+    assert not any(v.get("setpoints_rejected") for v in plant["vehicles"])
+
+
+def test_without_signing_a_second_ground_station_is_refused_and_the_flight_lands(tmp_path):
+    """No key: another system id's commands are dropped (MAV_OPTIONS bit 0, MAV_GCS_SYSID 255), and
+    once our ground station has armed the vehicles, a second one spoofing its id from another socket
+    is refused too (the plant's one-ground-station rule)."""
+    out = tmp_path / "run"
+
+    def attack(h: Hostile) -> None:
+        other_gcs, spoofed = encoder(system_id=254), encoder(system_id=255)
+        for n in range(100):
+            for message in commanding_messages(target=1 + (n % 3)):
+                h.send(message, other_gcs, h.vehicles[n % 3])
+                h.send(message, spoofed, h.vehicles[n % 3])
+            time.sleep(0.005)
+
+    hostile = Hostile(out, attack)
+    hostile.start()
+    summary = _fly(out, 12.0)
+    hostile.finish()
+    plant = json.loads((out / "plant_stats.json").read_text())
+    assert summary["outcome"] == "landed", summary
+    assert _tracking_rms(out) <= 5e-4
+    assert summary["setpoints_accepted"] == summary["setpoints_sent"], summary
+    assert _rejected(plant, "link_guard", "not the ground station's system id") == {kind: 100 for kind in KINDS}
+    assert _rejected(plant, "link_guard", "another ground station is flying it") == {kind: 100 for kind in KINDS}
+    senders = {s for v in plant["vehicles"] for s in v["link_guard"]["refused_senders"]}
+    assert {s.split(" at ")[0] for s in senders} == {"254/190", "255/190"}
+    assert np.all([v["armed"] is False for v in plant["vehicles"]])
