@@ -48,6 +48,7 @@ NEW_STREAM_LIMIT = 60 * UNITS_PER_S  # MAVLINK_SIGNING_TIMESTAMP_LIMIT (mavlink_
 MAX_STREAMS = 16  # MAVLINK_MAX_SIGNING_STREAMS (mavlink_types.h)
 SIGNATURE_BLOCK = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN  # 13: link id, 6-byte timestamp, 6-byte signature
 SAVE_EVERY_S = 10.0
+AUTOPILOT_START_AHEAD_S = 60.0  # GCS_MAVLINK::load_signing_key: "a timestamp 1 minute past the last recorded"
 # Accepted unsigned even with a key: a radio's own status reports, which it cannot sign
 # (ArduPilot GCS_Signing.cpp ``accept_list``). ArduPilot also accepts anything unsigned on its
 # channel 0 (USB); the plant's and the ground controller's links are all network or radio links.
@@ -196,7 +197,7 @@ class Signing:
     message type."""
 
     def __init__(self, key: bytes, store: TimestampStore | None = None,
-                 accepted_unsigned: frozenset = ACCEPTED_UNSIGNED):
+                 accepted_unsigned: frozenset = ACCEPTED_UNSIGNED, start_ahead_s: float = 0.0):
         if len(key) != KEY_BYTES:
             raise SigningKeyError(f"a signing key is {KEY_BYTES} bytes, got {len(key)}")
         self.key = bytes(key)
@@ -204,8 +205,10 @@ class Signing:
         self.store = store
         self.accepted_unsigned = accepted_unsigned
         stored = store.load() if store is not None else 0
-        # Past the last timestamp used, and never behind the wall clock.
-        self.timestamp = max(wall_timestamp(), stored + 1)
+        # Past the last timestamp used, and never behind the wall clock; an autopilot starts a further
+        # minute ahead (``start_ahead_s``), as ArduPilot's GCS_MAVLINK::load_signing_key does to cover
+        # what it used after its last save: a new stream must then be no older than the wall clock.
+        self.timestamp = max(wall_timestamp(), stored + 1) + int(start_ahead_s * UNITS_PER_S)
         self._streams: dict[tuple[int, int, int], int] = {}
         self._encoders: list = []
         self._saved_at = time.monotonic()

@@ -37,7 +37,7 @@ import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
 from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
-from protocol.mavlink_signing import Signing, key_id, load_key, timestamp_store_for
+from protocol.mavlink_signing import AUTOPILOT_START_AHEAD_S, Signing, key_id, load_key, timestamp_store_for
 from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
 from protocol.system import System
 from protocol import impairment, zenoh_link
@@ -152,7 +152,8 @@ class PlantServer:
         # Each vehicle is an autopilot of its own, with its own stream table; its link id is its index.
         key = load_key(config.signing_key_file)
         store = timestamp_store_for(config.signing_key_file, "plant") if key else None
-        self.signings = [None if key is None or i in on_firmware else Signing(key, store) for i in range(n)]
+        self.signings = [None if key is None or i in on_firmware else Signing(key, store, start_ahead_s=AUTOPILOT_START_AHEAD_S)
+                         for i in range(n)]
         for i, signing in enumerate(self.signings):
             if signing is not None:
                 self.endpoints[i].use_signing(signing, link_id=i)

@@ -2,18 +2,25 @@
 
 from __future__ import annotations
 
+import ast
 import json
+import subprocess
 import time
 
 import numpy as np
+import pytest
 
 from gcs.demo import DemoConfig, run_demo
 from gcs.metrics import FlightLog, tracking_errors
-from protocol.mavlink_link import mavlink
-from protocol.mavlink_signing import write_key
+from gcs.setup import disarm_all, give_signing_key, set_up
+from gcs.vehicles import VehicleLinks
+from protocol.mavlink_link import GUIDED_NOGPS, UdpEndpoint, command_long, mavlink
+from protocol.mavlink_signing import UNITS_PER_S, Signing, wall_timestamp, write_key
 from protocol.system import load_system
+from sitl_plant.firmware.processes import ARDUCOPTER, COPTER_PARM, stop as stop_processes
 
-from .hostile import Hostile, commanding_messages, encoder, signed_frames_in_tlog
+from .hostile import UP, Hostile, commanding_messages, encoder, signed_frames_in_tlog
+from .sitl_helpers import pump, running_plant
 
 SYSTEM = load_system("lee2014")
 START = (0.0, 4.2, -0.5)  # the figure-eight's own start
@@ -120,3 +127,107 @@ def test_without_signing_a_second_ground_station_is_refused_and_the_flight_lands
     senders = {s for v in plant["vehicles"] for s in v["link_guard"]["refused_senders"]}
     assert {s.split(" at ")[0] for s in senders} == {"254/190", "255/190"}
     assert np.all([v["armed"] is False for v in plant["vehicles"]])
+
+
+# -- against the real ArduCopter ----------------------------------------------------------------
+
+needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCopter SITL build at {ARDUCOPTER}")
+
+
+def _probes() -> dict[str, bytes]:
+    """The same frames for the firmware and the plant: a harmless command (REQUEST_MESSAGE, answered
+    by a COMMAND_ACK) to vehicle 1, from the ground station's system id, signed in every way that matters."""
+    probe = command_long(1, mavlink.MAV_CMD_REQUEST_MESSAGE, float(mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION))
+    good = encoder(key=KEY, link_id=7)
+    first = probe.pack(good)
+    now = wall_timestamp()
+    return {"unsigned": probe.pack(encoder()), "wrong key": probe.pack(encoder(key=WRONG_KEY, link_id=7)),
+            "signed": first, "replayed": first,
+            "new stream 30 s old": probe.pack(_at(encoder(key=KEY, link_id=8), now - 30 * UNITS_PER_S)),
+            "new stream 2 min old": probe.pack(_at(encoder(key=KEY, link_id=9), now - 120 * UNITS_PER_S)),
+            "signed, next": probe.pack(good)}
+
+
+def _at(enc, timestamp: int):
+    enc.signing.timestamp = timestamp
+    return enc
+
+
+def _answered(sock: UdpEndpoint, address, frames: dict, service=lambda: None) -> dict[str, bool]:
+    """Each frame sent on its own from ``sock``: was it answered (a COMMAND_ACK) within a second?"""
+    out = {}
+    for name, frame in frames.items():
+        sock.send_raw(frame, address)
+        deadline, acked = time.monotonic() + 1.0, False
+        while time.monotonic() < deadline and not acked:
+            acked = any(rx.message.get_type() == "COMMAND_ACK" and rx.message.command == mavlink.MAV_CMD_REQUEST_MESSAGE
+                        for rx in sock.receive())
+            service()
+            time.sleep(0.005)
+        out[name] = acked
+    return out
+
+
+def _first_address(sock: UdpEndpoint, service, timeout_s: float = 10.0) -> tuple:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if received := sock.receive():
+            return received[-1].address
+        service()
+        time.sleep(0.01)
+    raise TimeoutError("nothing heard on the third socket")
+
+
+@needs_ardupilot
+def test_the_real_arducopter_takes_the_key_flies_signed_and_rejects_what_the_plant_rejects(tmp_path):
+    """ArduCopter SITL (its own quad model, so no plant is needed): our ground station on SERIAL1 (a
+    telemetry radio's link, channel 1), a third socket on SERIAL2. The ground station gives it the key
+    (SETUP_SIGNING), and its set-up (parameters read, set, verified; GUIDED_NOGPS; arming) and setpoints
+    go through signed, every telemetry frame verified. Then the same seven frames go from the third
+    socket to the firmware and to the plant's emulated ArduPilot: each answers exactly the same ones."""
+    signing = Signing(KEY)
+    signing.unsigned_until_signed = {1}
+    links = VehicleLinks([1], ("127.0.0.1", 0), signing=signing)
+    third = UdpEndpoint(("127.0.0.1", 0), 255, 190)
+    workdir = tmp_path / "arducopter"
+    workdir.mkdir()
+    command = [str(ARDUCOPTER), "-I", "7", "--model", "quad", "--speedup", "10", "--defaults", str(COPTER_PARM), "-w",
+               "--sysid", "1", "--serial0", "none", "--serial1", f"udpclient:127.0.0.1:{links.endpoint.address[1]}",
+               "--serial2", f"udpclient:127.0.0.1:{third.address[1]}"]
+    with open(workdir / "log", "w") as log:
+        firmware = subprocess.Popen(command, cwd=workdir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while links.missing_heartbeats():
+            assert time.monotonic() < deadline, (workdir / "log").read_text()
+            links.service()
+            time.sleep(0.01)
+        give_signing_key(links, [1])
+        set_up(links, ["ardupilot"], 50.0, arm_timeout_s=60.0)
+        for _ in range(25):
+            links.send_attitude_targets([1], 0, np.eye(3)[None], np.zeros((1, 3)), np.array([0.2]))
+            pump(links, 0.02)
+        assert links.vehicles[1].armed and links.vehicles[1].custom_mode == GUIDED_NOGPS
+        disarm_all(links, [1])
+        deadline = time.monotonic() + 5
+        while links.vehicles[1].armed and time.monotonic() < deadline:  # until its HEARTBEAT says so
+            pump(links, 0.05)
+        assert not links.vehicles[1].armed
+        report = signing.report()
+        assert report["rejected_total"] == 0 and report["accepted"] > 100, report
+        assert report["accepted_unsigned_before_key"] >= 1  # it was heard before it had the key
+        address = _first_address(third, links.service)
+        firmware_answers = _answered(third, address, _probes(), links.service)
+    finally:
+        stop_processes([firmware])
+        links.close()
+    key_file = tmp_path / "key"
+    write_key(key_file, KEY)
+    with running_plant(tmp_path, "--signing-key", str(key_file), "--autopilot", "ardupilot", "--lockstep") as plant:
+        [vehicle_1, *_] = ast.literal_eval(UP.search(plant.log_file.read_text()).group(1))
+        plant_answers = _answered(third, vehicle_1, _probes())
+    third.close()
+    expected = {"unsigned": False, "wrong key": False, "signed": True, "replayed": False,
+                "new stream 30 s old": False, "new stream 2 min old": False, "signed, next": True}
+    assert firmware_answers == expected
+    assert plant_answers == firmware_answers
