@@ -833,6 +833,7 @@ class FlightLoop:
                       "foreign_packets": {vid: v.foreign_packets for vid, v in zip(self.ids, self.vehicles)},
                       "foreign_sources": [[sysid, where, count] for (sysid, where), count
                                           in self.links.foreign_sources.items()],
+                      "handler_errors": self.links.handler_errors,
                       # telemetry dropped for its signature (unsigned, wrong key, replayed), by kind
                       "signing": self.links.signing.report() if self.links.signing is not None else None},
         )

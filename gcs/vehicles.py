@@ -170,6 +170,7 @@ class VehicleLinks:
         self.unknown_sources = 0
         self.unknown_systems: set[int] = set()  # vehicles heard whose system id is not in the description
         self.foreign_sources: dict[tuple[int, str], int] = {}  # (system id, where from) -> packets dropped
+        self.handler_errors: dict[str, int] = {}  # "TYPE: Exception" -> messages that could not be handled
         self.setpoints_sent = 0
         self._next_heartbeat = 0.0
         # Called on every service() while set-up waits (PX4's pre-arm setpoint stream): see .setup.
@@ -248,7 +249,10 @@ class VehicleLinks:
         for connection in self.connections:
             received = connection.transport.receive()
             for rx in received:
-                self._handle(rx, connection)
+                try:
+                    self._handle(rx, connection)
+                except Exception as exc:  # a message no rule foresaw: counted and dropped, never the loop's end
+                    self._handler_error(rx, exc)
             count += len(received)
         if self.keepalive is not None:
             self.keepalive()
@@ -314,8 +318,11 @@ class VehicleLinks:
             if msg.time_boot_ms <= v.position_boot_ms:
                 v.stale_samples += 1
                 return
-            v.position = np.array([msg.x, msg.y, msg.z])
-            v.velocity = np.array([msg.vx, msg.vy, msg.vz])
+            position, velocity = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
+            if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
+                v.stale_samples += 1  # NaN or inf: not a position
+                return
+            v.position, v.velocity = position, velocity
             v.position_boot_ms = int(msg.time_boot_ms)
             v.position_arrival_ms = self._arrival_ms(rx.arrival_ns)
         elif kind == "TIMESYNC":
@@ -339,6 +346,13 @@ class VehicleLinks:
                 v.statustext.append(text)
             v.statustext_id = getattr(msg, "id", 0)
             log.info("vehicle %d: %s", v.system_id, text)
+
+    def _handler_error(self, rx, exc: Exception) -> None:
+        key = f"{rx.message.get_type()}: {type(exc).__name__}"
+        if key not in self.handler_errors:
+            log.error("%s from %d raised %r; dropped (and every such message from now on, counted)",
+                      rx.message.get_type(), rx.message.get_srcSystem(), exc)
+        self.handler_errors[key] = self.handler_errors.get(key, 0) + 1
 
     def _foreign(self, v: VehicleTelemetry, where: str, why: str) -> None:
         """A packet with a known vehicle's system id from elsewhere: dropped, counted, flagged once per source."""

@@ -52,6 +52,9 @@ DEFAULT_GCS_PORT = 14550
 FORCE_ARM_MAGIC = 21196
 
 QUATERNION_UNIT_TOLERANCE = 1e-3  # ArduPilot drops attitude targets outside this
+# At most this many datagrams per UdpEndpoint.receive(): a control period's telemetry is a handful
+# (three vehicles: about seven), so a flood is cut off long before it can starve a loop.
+DATAGRAMS_PER_RECEIVE = 256
 
 
 def new_encoder(system_id: int, component_id: int) -> mavlink.MAVLink:
@@ -174,8 +177,10 @@ class UdpEndpoint(MavlinkTransport):
         return self._admitted(decode_datagram(self._parser, self.counters, self.tlog, data, address, arrival_ns))
 
     def receive(self) -> list[ReceivedMessage]:
+        """What is waiting, up to :data:`DATAGRAMS_PER_RECEIVE` datagrams: a sender that floods the
+        socket cannot hold the caller's loop (the rest waits for the next call, or the kernel drops it)."""
         out = []
-        while True:
+        for _ in range(DATAGRAMS_PER_RECEIVE):
             try:
                 data, address = self.sock.recvfrom(4096)
             except (BlockingIOError, InterruptedError):
@@ -183,6 +188,7 @@ class UdpEndpoint(MavlinkTransport):
             except OSError:  # e.g. ICMP port unreachable reported on a later call
                 continue
             out.extend(self.decode(data, address, time.monotonic_ns()))
+        return out
 
     def close(self) -> None:
         self.sock.close()

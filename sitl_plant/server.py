@@ -59,6 +59,12 @@ log = logging.getLogger("sitl_plant")
 # would not repeat. Only vehicles answered the tick before are waited for, so a vehicle the
 # ground controller stops answering costs this once, not every tick.
 LOCKSTEP_STRAGGLER_S = 0.3
+# Bounded work under a flood of datagrams (ours are a dozen per tick): the receiving thread reads at
+# most RECEIVE_BURST from a socket before the next, queues at most INBOX_LIMIT, and the main loop
+# handles at most INBOX_PER_CALL between two physics steps.
+RECEIVE_BURST = 64
+INBOX_LIMIT = 4096
+INBOX_PER_CALL = 64
 
 
 @dataclass
@@ -105,6 +111,8 @@ class PlantStats:
     flight_started_s: float | None = None
     flight_ended_s: float | None = None
     release_thrust_ratio: float | None = None  # the vehicles' summed thrust over the system's weight when the stand let go
+    inbox_overflows: int = 0  # datagrams dropped because INBOX_LIMIT were already waiting (a flood)
+    handler_errors: dict = field(default_factory=dict)  # "TYPE: Exception" -> messages an autopilot failed on
 
 
 class PlantServer:
@@ -172,6 +180,10 @@ class PlantServer:
         self._slack = np.zeros(n, dtype=bool)
         self._tick_sent_ns: dict[int, int] = {}
         self._tick_answered: set = set()
+        # What the receiving thread has read: from each vehicle's ground station (the address its
+        # telemetry goes to) and its firmware, always queued and handled first; from anyone else,
+        # bounded. A flood from elsewhere then cannot push the ground station's setpoints out.
+        self._inbox_trusted: queue.SimpleQueue = queue.SimpleQueue()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._next_emit = {}
@@ -270,21 +282,33 @@ class PlantServer:
                 return
             for sock in ready:
                 i, from_firmware = socks[sock]
-                while True:
+                for _ in range(RECEIVE_BURST):  # then the next socket: a flood on one cannot starve the others
                     try:
                         data, address = sock.recvfrom(65536)
                     except (BlockingIOError, InterruptedError):
                         break
                     except OSError:
                         break
-                    self._inbox.put((i, data, address, time.monotonic_ns(), from_firmware))
+                    item = (i, data, address, time.monotonic_ns(), from_firmware)
+                    if from_firmware or address == self.vehicles[i].gcs_address:
+                        self._inbox_trusted.put(item)
+                    elif self._inbox.qsize() >= INBOX_LIMIT:
+                        self.stats.inbox_overflows += 1  # a flood: dropped here, not queued without end
+                    else:
+                        self._inbox.put(item)
 
     def _process_inbox(self):
-        while True:
+        """What arrived, up to INBOX_PER_CALL datagrams (called every physics step, and while lockstep
+        waits), the ground stations' and firmwares' first: the physics goes on under a flood from
+        elsewhere, which waits in the inbox or is dropped."""
+        for _ in range(INBOX_PER_CALL):
             try:
-                i, data, address, arrival_ns, from_firmware = self._inbox.get_nowait()
+                i, data, address, arrival_ns, from_firmware = self._inbox_trusted.get_nowait()
             except queue.Empty:
-                return
+                try:
+                    i, data, address, arrival_ns, from_firmware = self._inbox.get_nowait()
+                except queue.Empty:
+                    return
             if from_firmware:
                 self._relay_from_firmware(i, data, address)
                 continue
@@ -336,11 +360,22 @@ class PlantServer:
         if guard is None or guard.may_redirect_telemetry(rx):
             vehicle.gcs_address = rx.address
         before, armed_before = vehicle.accepted, vehicle.armed
-        vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, self.endpoints[i].pack(m), a))
+        try:
+            vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, self.endpoints[i].pack(m), a))
+        except Exception as exc:  # a message no rule foresaw: counted and dropped, never the end of the loop
+            self._handler_error(vehicle, msg, exc)
+            return
         if guard is not None:
             guard.handled(rx, armed_before, vehicle.armed)
         if vehicle.accepted > before:
             self._record_latency(vehicle, rx.arrival_ns)
+
+    def _handler_error(self, vehicle, msg, exc: Exception) -> None:
+        key = f"{msg.get_type()}: {type(exc).__name__}"
+        if key not in self.stats.handler_errors:
+            log.error("vehicle %d: %s from %d/%d raised %r; dropped (and every such message from now on, counted)",
+                      vehicle.system_id, msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(), exc)
+        self.stats.handler_errors[key] = self.stats.handler_errors.get(key, 0) + 1
 
     def _flight_time(self) -> float | None:
         return None if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
@@ -683,6 +718,8 @@ class PlantServer:
             "lockstep_timeouts": self.stats.lockstep_timeouts,
             "ticks_without_setpoint": self.stats.ticks_without_setpoint,
             "slack_ticks": self.stats.slack_ticks,
+            "inbox_overflows": self.stats.inbox_overflows,
+            "handler_errors": self.stats.handler_errors,
             "slack_events": self.slack_events.tolist(),
             "latency_ms": {
                 "count": int(lat.size),
