@@ -828,6 +828,9 @@ class FlightLoop:
             clocks={vid: v.clock.summary() for vid, v in zip(self.ids, self.vehicles)},
             counters={**{k: v for k, v in c.items() if k not in ("missed", "saturated", "slack", "control_errors", "cycles")},
                       "stale_zenoh_samples": self.inputs.stale_samples,
+                      # valid samples on the plant's keys from a second Zenoh publisher, dropped
+                      "foreign_zenoh_samples": self.inputs.foreign_samples,
+                      "foreign_zenoh_publishers": self.inputs.foreign_publishers,
                       "stale_vehicle_samples": sum(v.stale_samples for v in self.vehicles),
                       # packets with a vehicle's id from a connection or address not its own, dropped
                       "foreign_packets": {vid: v.foreign_packets for vid, v in zip(self.ids, self.vehicles)},

@@ -20,6 +20,7 @@ A sample with a wrong magic, version, kind, size or a non-finite number raises
 from __future__ import annotations
 
 import json
+import logging
 import struct
 import time
 from dataclasses import dataclass
@@ -38,6 +39,8 @@ PHASE_NAMES = {PHASE_HELD: "held", PHASE_FLYING: "flying", PHASE_CRASHED: "crash
 _HEADER = struct.Struct("<4sHHQddHH")
 _PAYLOAD = struct.Struct("<13d")
 _LINK = np.dtype([("q", "<f8", 3), ("omega", "<f8", 3), ("tension", "<f8"), ("slack_events", "<u4")])
+
+log = logging.getLogger("zenoh")
 
 DEFAULT_PREFIX = "payload_sitl"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -218,9 +221,17 @@ class PlantStateSubscriber:
     loop latency. Bad samples are counted and dropped, as are duplicates and
     samples older than the newest held. ``RING_DEPTH`` samples per key are kept;
     a loop that polls less often than that loses the oldest (it flies on the newest).
+
+    One publisher at a time: samples are told apart by the Zenoh session that stamped them
+    (``Timestamp.get_id()``; the plant stamps every sample). The first valid sample's publisher is
+    followed; valid samples from another are counted in ``foreign_samples`` and dropped (logged
+    once per publisher), unless the one followed has been silent for ``PUBLISHER_TAKEOVER_S``: then
+    the plant was restarted, and its new session is followed. Zenoh without authentication cannot
+    stop a publisher from forging another session's stamp: README "Security".
     """
 
     RING_DEPTH = 32
+    PUBLISHER_TAKEOVER_S = 1.0
 
     def __init__(self, session, prefix: str, n_links: int):
         import zenoh
@@ -234,6 +245,11 @@ class PlantStateSubscriber:
         self.links_arrival_ns = 0
         self.bad_samples = 0
         self.stale_samples = 0
+        self.foreign_samples = 0
+        self.publisher: str | None = None  # the Zenoh id of the session whose samples are followed
+        self.publisher_changes = 0
+        self.foreign_publishers: dict[str, int] = {}
+        self._publisher_heard_ns = 0
         self.presence = PlantPresence(session, prefix)
         self._payload_sub = session.declare_subscriber(k.payload, zenoh.handlers.RingChannel(self.RING_DEPTH))
         self._links_sub = session.declare_subscriber(k.links, zenoh.handlers.RingChannel(self.RING_DEPTH))
@@ -260,12 +276,38 @@ class PlantStateSubscriber:
             except CodecError:
                 self.bad_samples += 1
                 continue
+            followed = self.publisher
+            if not self._from_publisher(sample.timestamp):
+                continue
+            if self.publisher != followed:
+                held = newest = None  # a new publisher (a restarted plant) counts its samples from 1 again
             current = newest or held
             if current is not None and decoded.header.seq <= current.header.seq:
                 self.stale_samples += 1
                 continue
             newest, stamp = decoded, sample.timestamp
         return newest, stamp
+
+    def _from_publisher(self, stamp) -> bool:
+        """Whether a valid sample stamped ``stamp`` comes from the publisher followed (see the class)."""
+        source = str(stamp.get_id()) if stamp is not None else "unstamped"
+        now = time.monotonic_ns()
+        if source != self.publisher:
+            if self.publisher is not None and now - self._publisher_heard_ns < self.PUBLISHER_TAKEOVER_S * 1e9:
+                if source not in self.foreign_publishers:
+                    log.warning("Zenoh samples on the plant's keys from a second publisher (%s, following %s) "
+                                "are dropped: two plants with one key prefix, or somebody else?", source, self.publisher)
+                self.foreign_publishers[source] = self.foreign_publishers.get(source, 0) + 1
+                self.foreign_samples += 1
+                return False
+            if self.publisher is not None:
+                log.warning("Zenoh samples now from %s (%s silent %.1f s): a restarted plant", source, self.publisher,
+                            (now - self._publisher_heard_ns) / 1e9)
+                self.publisher_changes += 1
+                self.payload = self.links = None  # the old publisher's: not to be compared with the new one's
+            self.publisher = source
+        self._publisher_heard_ns = now
+        return True
 
     def latest(self) -> tuple[PayloadSample | None, LinkSample | None]:
         """The newest samples decoded so far (by :meth:`poll`)."""

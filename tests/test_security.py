@@ -10,13 +10,18 @@ import time
 import numpy as np
 import pytest
 
+import zenoh
+
 from gcs.demo import DemoConfig, run_demo
+from gcs.loop import FlyConfig
 from gcs.metrics import FlightLog, tracking_errors
 from gcs.setup import disarm_all, give_signing_key, set_up
 from gcs.vehicles import VehicleLinks
 from protocol.mavlink_link import GUIDED_NOGPS, UdpEndpoint, command_long, mavlink
 from protocol.mavlink_signing import UNITS_PER_S, Signing, wall_timestamp, write_key
+from protocol import zenoh_link
 from protocol.system import load_system
+from sitl_plant.server import PlantConfig
 from sitl_plant.firmware.processes import ARDUCOPTER, COPTER_PARM, stop as stop_processes
 
 from .hostile import UP, Hostile, commanding_messages, encoder, signed_frames_in_tlog
@@ -231,3 +236,76 @@ def test_the_real_arducopter_takes_the_key_flies_signed_and_rejects_what_the_pla
                 "new stream 30 s old": False, "new stream 2 min old": False, "signed, next": True}
     assert firmware_answers == expected
     assert plant_answers == firmware_answers
+
+
+# -- Zenoh -----------------------------------------------------------------------------------------
+
+
+def test_zenoh_samples_malformed_or_from_a_second_publisher_are_counted_and_dropped(tmp_path):
+    """The ground station's subscriber with two publishers on the plant's keys: the plant, and another
+    session putting garbage, a wrong layout version, and valid samples (stamped with its own session,
+    or not stamped) numbered far ahead. Only the plant's are taken; once the plant has been silent
+    for a second, a restarted plant's are, numbered from 1 again."""
+    endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
+    keys = zenoh_link.keys()
+    with zenoh.open(zenoh_link.session_config(listen=[endpoint])) as hub:
+        inputs = zenoh_link.PlantStateSubscriber(hub, zenoh_link.DEFAULT_PREFIX, 3)
+        with zenoh.open(zenoh_link.session_config(connect=[endpoint])) as plant, \
+                zenoh.open(zenoh_link.session_config(connect=[endpoint])) as other:
+
+            def put(session, seq, stamped=True, layout=None):
+                payload, links = layout or _samples(seq)
+                stamp = session.new_timestamp() if stamped else None
+                for key, data in ((keys.payload, payload), (keys.links, links)):
+                    session.put(key, data, timestamp=stamp) if stamp else session.put(key, data)
+
+            _until(lambda: (put(plant, 1), inputs.poll(), inputs.payload is not None)[-1])
+            for seq in range(2, 6):
+                put(plant, seq)
+            payload, links = _samples(10 ** 6)
+            wrong_version = (payload[:4] + b"\x02\x00" + payload[6:], links[:4] + b"\x02\x00" + links[6:])
+            # One at a time, each until it is counted: the subscriber keeps only its newest RING_DEPTH.
+            counted = lambda: inputs.bad_samples + inputs.foreign_samples  # noqa: E731
+            for seq in range(50):
+                put(plant, 6 + seq)  # the plant goes on publishing meanwhile, as it does at 200 Hz
+                for kw in (dict(layout=(b"garbage", b"\x00" * 40)), dict(layout=wrong_version),
+                           dict(seq=10 ** 6 + seq), dict(seq=2 * 10 ** 6 + seq, stamped=False)):
+                    before = counted()
+                    put(other, kw.pop("seq", 0), **kw)
+                    _until(lambda: (inputs.poll(), counted() == before + 2)[-1])
+            put(plant, 56)
+            _until(lambda: (inputs.poll(), inputs.payload.header.seq == 56)[-1])
+            assert inputs.payload.header.seq == 56 and inputs.links.header.seq == 56
+            assert inputs.bad_samples == 2 * 2 * 50  # garbage and wrong version, on both keys
+            assert inputs.foreign_samples == 2 * 2 * 50
+            assert set(inputs.foreign_publishers) == {str(other.zid()), "unstamped"}
+            assert inputs.publisher == str(plant.zid())
+        time.sleep(zenoh_link.PlantStateSubscriber.PUBLISHER_TAKEOVER_S + 0.2)
+        with zenoh.open(zenoh_link.session_config(connect=[endpoint])) as restarted:
+            _until(lambda: (put(restarted, 1), inputs.poll(), inputs.publisher == str(restarted.zid()))[-1])
+            assert inputs.publisher_changes == 1 and inputs.payload.header.seq == 1
+        inputs.close()
+
+
+def _samples(seq: int) -> tuple[bytes, bytes]:
+    h = zenoh_link.Header(seq, seq * 0.005, 0.0, zenoh_link.PHASE_HELD)
+    payload = zenoh_link.encode_payload(h, np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3))
+    links = zenoh_link.encode_links(h, np.tile([0.0, 0.0, 1.0], (3, 1)), np.zeros((3, 3)), np.ones(3), np.zeros(3))
+    return payload, links
+
+
+def _until(condition, timeout_s: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, "not within the time"
+        time.sleep(0.02)
+
+
+def test_zenoh_listens_and_connects_on_loopback_only_by_default():
+    """Peer mode, no multicast scouting (which would send to 224.0.0.224 on every interface), the
+    plant listening and the ground station connecting on 127.0.0.1 only."""
+    for config, key in ((zenoh_link.session_config(listen=list(PlantConfig.zenoh_listen)), "listen"),
+                        (zenoh_link.session_config(connect=list(FlyConfig.zenoh_connect)), "connect")):
+        assert json.loads(config.get_json("mode")) == "peer"
+        assert json.loads(config.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(config.get_json(f"{key}/endpoints")) == ["tcp/127.0.0.1:7447"]
