@@ -41,6 +41,13 @@ def free_udp_port() -> int:
     return free_udp_ports(1)[0]
 
 
+def free_tcp_port() -> int:
+    """A free TCP port on 127.0.0.1 for a program that must be told one (Zenoh's TLS listener)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 @dataclass
 class Plant:
     process: subprocess.Popen

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import ast
 import json
+import shutil
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import zenoh
 
-from gcs.demo import DemoConfig, run_demo
+from gcs.demo import DemoConfig, run_demo, stop_plant
 from gcs.loop import FlyConfig
 from gcs.metrics import FlightLog, tracking_errors
 from gcs.setup import disarm_all, give_signing_key, set_up
@@ -25,13 +28,14 @@ from sitl_plant.server import PlantConfig
 from sitl_plant.firmware.processes import ARDUCOPTER, COPTER_PARM, stop as stop_processes
 
 from .hostile import UP, Hostile, commanding_messages, encoder, signed_frames_in_tlog
-from .sitl_helpers import pump, running_plant
+from .sitl_helpers import free_tcp_port, pump, running_plant
 
 SYSTEM = load_system("lee2014")
 START = (0.0, 4.2, -0.5)  # the figure-eight's own start
 KEY = bytes(range(40, 72))
 WRONG_KEY = bytes(range(41, 73))
 KINDS = ("COMMAND_LONG", "SET_MODE", "PARAM_SET", "SET_ATTITUDE_TARGET")
+DOCS_ZENOH = Path(__file__).resolve().parent.parent / "docs" / "zenoh"
 
 
 def _fly(out, duration_s, **kw):
@@ -309,3 +313,70 @@ def test_zenoh_listens_and_connects_on_loopback_only_by_default():
         assert json.loads(config.get_json("mode")) == "peer"
         assert json.loads(config.get_json("scouting/multicast/enabled")) is False
         assert json.loads(config.get_json(f"{key}/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+def _certificates(directory: Path) -> None:
+    """A CA, certificates it signs for the plant, the ground station and an intruder, and a rogue
+    certificate from another CA (openssl; subjectAltName 127.0.0.1 and localhost)."""
+    def run(*args):
+        subprocess.run(["openssl", *args], cwd=directory, check=True, capture_output=True)
+
+    (directory / "san.ext").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n")
+    for ca in ("ca", "other-ca"):
+        run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-days", "1",
+            "-subj", f"/CN={ca}")
+    for name, ca in (("plant", "ca"), ("gcs", "ca"), ("rogue", "other-ca")):
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "1", "-extfile", "san.ext")
+
+
+def _documented_config(name: str, directory: Path, port: int, **replace) -> Path:
+    """docs/zenoh/NAME.json5 as README says to adapt it: our paths, and an address on loopback."""
+    text = (DOCS_ZENOH / f"{name}.json5").read_text().replace("/etc/payload_sitl/zenoh/", f"{directory}/")
+    text = text.replace("tls/0.0.0.0:7448", f"tls/127.0.0.1:{port}").replace("tls/plant.example:7448", f"tls/localhost:{port}")
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    path = directory / f"{name}-{len(replace)}.json5"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed: no certificates to make")
+def test_zenoh_with_the_documented_tls_and_password_configuration(tmp_path):
+    """The plant with docs/zenoh/plant.json5: a ground station with docs/zenoh/gcs.json5 gets its
+    samples and presence; one with the wrong password, one with a certificate of another CA, and one
+    with no TLS at all get nothing."""
+    _certificates(tmp_path)
+    users = tmp_path / "users.txt"
+    users.write_text("plant:change-me-plant\ngcs:change-me-gcs\n")
+    users.chmod(0o600)
+    port = free_tcp_port()
+    plant_config = _documented_config("plant", tmp_path, port)
+    stats = tmp_path / "plant_stats.json"
+    with open(tmp_path / "plant.log", "w") as log:
+        process = subprocess.Popen([sys.executable, "-m", "sitl_plant.cli", "--zenoh-config", str(plant_config),
+                                    "--vehicle-ports", "0,0,0", "--gcs", "127.0.0.1:9", "--stats-file", str(stats), "-v"],
+                                   stdout=log, stderr=subprocess.STDOUT)
+    try:
+        clients = {"gcs": _documented_config("gcs", tmp_path, port),
+                   "wrong password": _documented_config("gcs", tmp_path, port, **{'"change-me-gcs"': '"guess"'}),
+                   "rogue certificate": _documented_config("gcs", tmp_path, port, **{"gcs.key": "rogue.key", "gcs.pem": "rogue.pem"}),
+                   "no TLS": None}
+        heard = {}
+        for name, config in clients.items():
+            session_config = (zenoh_link.session_config(config_file=config) if config else
+                              zenoh_link.session_config(connect=[f"tcp/127.0.0.1:{port}"]))
+            with zenoh.open(session_config) as session:
+                inputs = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
+                deadline = time.monotonic() + (60 if name == "gcs" else 2)  # the plant may still be compiling
+                while time.monotonic() < deadline and not (inputs.payload and inputs.presence.ready):
+                    assert process.poll() is None, (tmp_path / "plant.log").read_text()
+                    inputs.poll()
+                    time.sleep(0.02)
+                heard[name] = bool(inputs.payload) and inputs.presence.ready
+                inputs.close()
+    finally:
+        stop_plant(process, timeout_s=15)
+    assert heard == {"gcs": True, "wrong password": False, "rogue certificate": False, "no TLS": False}
