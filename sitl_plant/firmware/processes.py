@@ -126,6 +126,12 @@ def start_px4(px4_dir: Path, workdir: Path, instance: int, env: dict, log, etc: 
 # air density, and at CMAC's 584 m ArduCopter would scale its thrust by 1/0.945
 # (AP_MotorsMulticopter::get_compensation_gain).
 ARDUPILOT_HOME = "-35.363262,149.165237,0,0"
+# ArduPilot SITL paces itself to --speedup times real time when its physics answers at once
+# (SITL::Aircraft::sync_frame_time, SIM_SPEEDUP): at 1 it waits out the 20-30 s of simulated boot
+# before it can arm. It waits for the plant's answer to every servo packet all the same, so the
+# plant sets the pace: real time, or in lockstep the ground controller's. Nothing in its simulated
+# time changes.
+ARDUPILOT_SPEEDUP = 100
 
 
 def start_arducopter(binary: Path, workdir: Path, instance: int, system_id: int, defaults: list[Path],
@@ -138,7 +144,7 @@ def start_arducopter(binary: Path, workdir: Path, instance: int, system_id: int,
     require(binary, "the ArduCopter SITL binary")
     command = [str(binary), "-I", str(instance), "--model", "JSON:127.0.0.1", "--sim-port-out", str(physics_port),
                "--sysid", str(system_id), "--defaults", ",".join(str(p) for p in defaults), "-w",
-               "--home", ARDUPILOT_HOME, "--serial0", f"udpclient:127.0.0.1:{telemetry_port}",
+               "--home", ARDUPILOT_HOME, "--speedup", str(ARDUPILOT_SPEEDUP), "--serial0", f"udpclient:127.0.0.1:{telemetry_port}",
                "--serial1", "none", "--serial2", "none"]
     return subprocess.Popen(command, cwd=workdir, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
