@@ -162,6 +162,7 @@ def _keygen(path: str) -> int:
 
     key = new_key()
     try:
+        Path(path).parent.mkdir(parents=True, exist_ok=True, mode=0o700)
         write_key(path, key)
     except FileExistsError:
         print(f"gcs: {path} exists; a key is not overwritten (remove it first)", file=sys.stderr)

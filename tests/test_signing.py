@@ -167,3 +167,16 @@ def test_endpoints_sign_check_and_keep_the_key_out_of_logs_and_tlogs(tmp_path, c
     data = (tmp_path / "a.tlog").read_bytes()
     assert tlog.records == 1 and KEY not in data
     assert KEY.hex() not in caplog.text
+
+
+def test_gcs_keygen_writes_a_key_only_its_owner_reads_and_never_overwrites(tmp_path, capsys):
+    from gcs.cli import main
+
+    path = tmp_path / "new" / "signing.key"
+    assert main(["keygen", str(path)]) == 0
+    key = ms.load_key(path)
+    assert len(key) == 32 and oct(path.stat().st_mode & 0o777) == "0o600"
+    out = capsys.readouterr().out
+    assert ms.key_id(key) in out and key.hex() not in out
+    assert main(["keygen", str(path)]) == 2 and ms.load_key(path) == key
+    assert "not overwritten" in capsys.readouterr().err
