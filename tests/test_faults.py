@@ -96,17 +96,6 @@ def test_delay_jitter_and_loss_tracked_within_2cm_with_compensation(tmp_path):
         assert c["delayed"] == c["passed"]
 
 
-def test_one_vehicle_blackout_flagged_failsafe_and_recovered(tmp_path):
-    summary, log = _fly(tmp_path, "blackout", 13.0, "v2.blackout=5+2")
-    assert summary["outcome"] == "landed"  # no crash, every process alive to the end
-    flagged = [t for t, text in summary["input_events"] if text.startswith("vehicle 2 stale")]
-    assert flagged and 5.0 <= flagged[0] <= 5.5, summary["input_events"]
-    assert summary["vehicle_setpoint_timeouts"] == [0, 1, 0]  # its own failsafe engaged, the others' did not
-    assert any(text == "vehicle 2 fresh again" for _, text in summary["input_events"])
-    after = tracking_errors(log, 12.0, 13.0)  # within 5 s of the blackout's end
-    assert after.payload_position_max_m < 0.05, after
-
-
 def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
     # A jitter of +-4 ms on 5 ms spacing reorders MAVLink packets (when two delays differ by more
     # than 5 ms); duplicates on both paths.
@@ -124,16 +113,24 @@ def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
     assert tracking_errors(log, 4.0, 6.0).payload_position_max_m < 0.05
 
 
-def test_zenoh_payload_loss_for_one_second_is_flagged_and_recovered(tmp_path):
-    summary, log = _fly(tmp_path, "zenoh", 10.0, "zenoh.blackout=4+1")
-    assert summary["outcome"] == "landed"
+def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_path):
+    """One flight, two faults: the payload and link samples lost for 1 s from 4 s (dead reckoning
+    spans it; no vehicle misses a setpoint), then vehicle 2's MAVLink cut both ways for 2 s from 8 s
+    (flagged stale, its own failsafe engages, the others' do not; fresh again after)."""
+    summary, log = _fly(tmp_path, "faults", 15.0, "zenoh.blackout=4+1,v2.blackout=8+2")
+    assert summary["outcome"] == "landed"  # no crash, every process alive to the end
     events = summary["input_events"]
     stale = [t for t, text in events if text.startswith("payload stale")]
     fresh = [t for t, text in events if text == "payload fresh again"]
     assert stale and 4.0 <= stale[0] <= 4.5 and fresh and 5.0 <= fresh[0] <= 5.1, events
     assert summary["input_counters"]["dead_reckoning_cycles"] > 150
-    assert summary["vehicle_setpoint_timeouts"] == [0, 0, 0]  # the vehicles never lost their setpoints
-    after = tracking_errors(log, 8.0, 10.0)
+    assert tracking_errors(log, 7.0, 8.0).payload_position_max_m < 0.05  # recovered before the next fault
+    flagged = [t for t, text in events if text.startswith("vehicle 2 stale")]
+    assert flagged and 8.0 <= flagged[0] <= 8.5, events
+    assert any(text == "vehicle 2 fresh again" for _, text in events)
+    # vehicle 2's own failsafe engaged once (its blackout), nobody's for the Zenoh loss
+    assert summary["vehicle_setpoint_timeouts"] == [0, 1, 0]
+    after = tracking_errors(log, 14.0, 15.0)  # within 5 s of the blackout's end
     assert after.payload_position_max_m < 0.05, after
 
 
