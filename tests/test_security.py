@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -380,3 +381,39 @@ def test_zenoh_with_the_documented_tls_and_password_configuration(tmp_path):
     finally:
         stop_plant(process, timeout_s=15)
     assert heard == {"gcs": True, "wrong password": False, "rogue certificate": False, "no TLS": False}
+
+
+def test_a_flight_with_forged_and_malformed_zenoh_samples_published_at_the_plant_is_unaffected(tmp_path):
+    """During a lockstep flight a third Zenoh session connects to the plant's endpoint and publishes,
+    on the plant's own keys, garbage, version-2 layouts and valid samples numbered far ahead with the
+    payload 3 m off. They reach the ground station (the plant's peer session forwards them to it) and
+    each is counted and dropped: malformed ones as bad, the valid ones as another publisher's. The
+    flight is the unattacked one."""
+    out = tmp_path / "run"
+    endpoint_pattern = re.compile(r"zenoh \('([^']+)',\)")
+    published = []
+
+    def attack(h: Hostile) -> None:
+        endpoint = endpoint_pattern.search(h.log_path.read_text()).group(1)
+        keys = zenoh_link.keys()
+        with zenoh.open(zenoh_link.session_config(connect=[endpoint])) as session:
+            for seq in range(400):
+                h_ = zenoh_link.Header(10 ** 7 + seq, 100.0 + seq * 0.005, 50.0, zenoh_link.PHASE_FLYING)
+                forged = zenoh_link.encode_payload(h_, np.array([0.0, 4.2, 2.5]), np.zeros(3), np.eye(3), np.zeros(3))
+                for data in (b"garbage", forged[:4] + b"\x02\x00" + forged[6:], forged):
+                    session.put(keys.payload, data, timestamp=session.new_timestamp())
+                    published.append(data)
+                time.sleep(0.005)
+
+    hostile = Hostile(out, attack)
+    hostile.start()
+    summary = _fly(out, 12.0)
+    hostile.finish()
+    assert len(published) == 1200
+    assert summary["outcome"] == "landed", summary
+    assert _tracking_rms(out) <= 5e-4
+    counters = summary["input_counters"]
+    # Measured 2026-12-17: 800 and 400, all of them. A stall of the ground station longer than its
+    # ring of 32 samples per key would lose some before they are counted: a tenth is allowed for that.
+    assert 720 <= summary["bad_zenoh_samples"] <= 800 and 360 <= counters["foreign_zenoh_samples"] <= 400, counters
+    assert len(counters["foreign_zenoh_publishers"]) == 1
