@@ -125,6 +125,8 @@ def main(argv=None) -> int:
     import logging
 
     args = build_parser().parse_args(argv)
+    if args.command in ("fly", "demo", "sweep"):
+        take_sigint()
     logging.basicConfig(level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
                         format="gcs: %(message)s")
     if args.command == "keygen":
@@ -155,6 +157,16 @@ def main(argv=None) -> int:
     except SigningKeyError as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 2
+
+
+def take_sigint() -> None:
+    """Ctrl-C (SIGINT) as KeyboardInterrupt, even when started with SIGINT ignored: a shell starts
+    background jobs (``cmd &``, nohup, CI runners) so, and Python then leaves it ignored. ``gcs fly``'s
+    SIGINT is its way to land the vehicles (README "Ctrl-C"); it must never be lost."""
+    import signal
+
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def _keygen(path: str) -> int:

@@ -204,6 +204,7 @@ def main(argv=None) -> int:
         relay.stopping = True
 
     signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)  # also when started with SIGINT ignored (a background job): stop on it
     print(f"impair-relay: vehicles -> {config.listen[0]}:{config.listen[1]} -> {config.to[0]}:{config.to[1]}"
           f"{'  impairment: ' + config.impair if config.impair else ''}", file=sys.stderr)
     try:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import socket
+import signal
 import subprocess
 import sys
 import threading
@@ -106,7 +107,8 @@ def test_gcs_flies_the_plant_through_the_relay_in_real_time(tmp_path):
         stats_file = tmp_path / "relay.json"
         relay = subprocess.Popen([sys.executable, "-m", "protocol.relay", "--listen", f"127.0.0.1:{plant.gcs_port}",
                                   "--to", f"127.0.0.1:{fly_port}", "--impair", "delay=10ms",
-                                  "--stats", str(stats_file)])
+                                  "--stats", str(stats_file)],  # with SIGINT ignored, as a background job: it stops on it all the same
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
             fly = subprocess.run([sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{fly_port}",
                                   "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "hover",

@@ -303,7 +303,10 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
         fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{plant.gcs_port}",
                    "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "figure8", "--duration", "60", "-q",
                    "--summary", str(tmp_path / "fly.json")]
-        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # Started as a shell starts a background job (`gcs fly ... &`, nohup, a CI runner): SIGINT
+        # ignored. Ctrl-C must land the vehicles all the same (gcs.cli.take_sigint).
+        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
             with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
                 sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
