@@ -299,9 +299,14 @@ class Signing:
 
     def report(self) -> dict:
         """Counters for stats files: accepted, and rejected by verdict then message type."""
-        by_verdict: dict[str, dict[str, int]] = {}
-        for (verdict, kind), count in sorted(self.rejected.items()):
-            by_verdict.setdefault(verdict, {})[kind] = count
         return {"key_id": self.id, "accepted": self.accepted, "accepted_unsigned_before_key": self.accepted_before_key,
-                "rejected": by_verdict,
+                "rejected": by_reason_and_kind(self.rejected),
                 "rejected_total": sum(self.rejected.values())}
+
+
+def by_reason_and_kind(counts: Counter) -> dict[str, dict[str, int]]:
+    """``{(reason, message type): n}`` as ``{reason: {message type: n}}``, for JSON reports."""
+    out: dict[str, dict[str, int]] = {}
+    for (reason, kind), count in sorted(counts.items()):
+        out.setdefault(reason, {})[kind] = count
+    return out

@@ -27,6 +27,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 from protocol.mavlink_link import mavlink
+from protocol.mavlink_signing import by_reason_and_kind
 
 DEFAULT_GCS_SYSTEM_ID = 255  # MAV_GCS_SYSID's default (GCS.cpp), and our ground controller's id
 ALWAYS_ACCEPTED = frozenset({mavlink.MAVLINK_MSG_ID_RADIO, mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
@@ -105,9 +106,6 @@ class LinkGuard:
         return False
 
     def report(self) -> dict:
-        by_reason: dict[str, dict[str, int]] = {}
-        for (reason, kind), count in sorted(self.refused.items()):
-            by_reason.setdefault(reason, {})[kind] = count
         return {"gcs_system_id": self.gcs_system_id, "enforce_gcs_system_id": self.enforce_gcs_system_id,
-                "flown_by": str(self.flown_by) if self.flown_by else None, "refused": by_reason,
+                "flown_by": str(self.flown_by) if self.flown_by else None, "refused": by_reason_and_kind(self.refused),
                 "refused_total": sum(self.refused.values()), "refused_senders": dict(self.refused_senders)}
