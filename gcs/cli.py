@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
     fly_p.add_argument("--arm-timeout", type=float, default=60.0, metavar="S",
                        help="how long refused arming is retried, every second (default 60)")
+    fly_p.add_argument("--estimate-wait", type=float, default=120.0, metavar="S",
+                       help="longest wait for each ArduPilot EKF to have an absolute position before arming "
+                            "(default 120; 0 = fly without, for a vehicle with no GPS or motion capture fused)")
     fly_p.add_argument("--signing-key", default=None, metavar="FILE",
                        help="MAVLink 2 signing key file (gcs keygen); default $PAYLOAD_SITL_SIGNING_KEY if set, else "
                             "no signing. With a key, unsigned and wrongly signed telemetry is dropped (README: Security)")
@@ -196,7 +199,7 @@ def _fly(args, system) -> int:
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
-        arm_timeout_s=args.arm_timeout,
+        arm_timeout_s=args.arm_timeout, estimate_wait_s=args.estimate_wait,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
         signing_key_file=args.signing_key, give_signing_key=args.give_signing_key,
     ))

@@ -129,6 +129,7 @@ class FlyConfig:
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
     arm_timeout_s: float = 60.0    # how long refused arming is retried (ArduCopter SITL: ~20 s of pre-arm failures)
+    estimate_wait_s: float = 120.0  # longest wait for the vehicles' EKFs to have a position (0: no wait; gcs.setup)
     signing_key_file: str | None = None  # MAVLink 2 signing key (protocol.mavlink_signing); None: $PAYLOAD_SITL_SIGNING_KEY or none
     give_signing_key: bool = False  # send the vehicles the key (SETUP_SIGNING) before set-up: over a trusted link only
 
@@ -220,7 +221,8 @@ class GroundStation:
         _wait_for_everything(self.config, self.links, self.inputs, plant_gone)
         if self.config.give_signing_key:
             give_signing_key(self.links, list(self.links.vehicles))
-        found = set_up(self.links, self.config.system.autopilots, self.config.control_rate_hz, self.config.arm_timeout_s)
+        found = set_up(self.links, self.config.system.autopilots, self.config.control_rate_hz, self.config.arm_timeout_s,
+                       self.config.estimate_wait_s)
         return FlightLoop(self.config, self.links, self.inputs, ctrl, found).run()
 
     def close(self) -> None:

@@ -6,7 +6,8 @@ The sequence, for every vehicle, each step confirmed before the next:
 1. its autopilot, from its HEARTBEAT, checked against the system description (:mod:`.autopilots`);
 2. the streams the controller needs (SET_MESSAGE_INTERVAL, acknowledged);
 3. the autopilot's parameters read, set and verified (ArduPilot: GUID_OPTIONS, ATC_ANGLE_BOOST,
-   GUID_TIMEOUT; PX4: COM_OF_LOSS_T);
+   GUID_TIMEOUT; PX4: COM_OF_LOSS_T); then, for ArduPilot, its EKF with an absolute position
+   (:func:`wait_for_estimates`);
 4. for an autopilot that needs it (PX4), a setpoint stream at the control rate (level at the
    vehicle's heading, zero thrust) from :data:`PRESTREAM_S` before the mode change until the
    flight's first setpoints;
@@ -112,7 +113,31 @@ def _level(attitude) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def set_up(links: VehicleLinks, declared, control_rate_hz: float, arm_timeout_s: float) -> dict[int, Autopilot]:
+def wait_for_estimates(links: VehicleLinks, ids, found: dict[int, Autopilot], timeout_s: float) -> None:
+    """Step 3b: until every vehicle's state estimate is fit to fly on (ArduPilot: an EKF with an
+    absolute position, :mod:`.autopilots.ardupilot`); VehicleError naming what each still lacks after
+    ``timeout_s`` (``gcs fly --estimate-wait``; 0 skips the wait, for a vehicle with no position source)."""
+    for vid in ids:
+        found[vid].request_estimate_status(links, vid)
+    deadline = time.monotonic() + timeout_s
+    waiting = {vid: found[vid].estimate_ready(links.vehicles[vid]) for vid in ids}
+    if any(waiting.values()):
+        log.info("waiting for the vehicles' estimators: %s", "; ".join(f"vehicle {vid}: {why}"
+                                                                       for vid, why in waiting.items() if why))
+    started = time.monotonic()
+    while any(waiting.values()):
+        if time.monotonic() > deadline:
+            raise VehicleError("; ".join(f"vehicle {vid}: {why}" for vid, why in waiting.items() if why) +
+                               f" after {timeout_s:g} s (GPS, or motion capture as external navigation, not fused?"
+                               " --estimate-wait 0 flies without); no vehicle is armed")
+        _serve(links, 0.1)
+        waiting = {vid: found[vid].estimate_ready(links.vehicles[vid]) for vid in ids}
+    if time.monotonic() - started > 0.5:
+        log.info("the vehicles' estimators are ready after %.1f s", time.monotonic() - started)
+
+
+def set_up(links: VehicleLinks, declared, control_rate_hz: float, arm_timeout_s: float,
+           estimate_wait_s: float = 0.0) -> dict[int, Autopilot]:
     """Steps 1-6 of the module docstring; returns each vehicle's autopilot. VehicleError, with no
     vehicle armed, if any step fails."""
     ids = list(links.vehicles)
@@ -122,6 +147,8 @@ def set_up(links: VehicleLinks, declared, control_rate_hz: float, arm_timeout_s:
             links.set_message_interval(vid, message_id, rate_hz)
         found[vid].configure(links, vid)
         log.info("vehicle %d: %s, %s", vid, found[vid].name, found[vid].settings)
+    if estimate_wait_s > 0:
+        wait_for_estimates(links, ids, found, estimate_wait_s)
     streamed = [vid for vid in ids if found[vid].stream_before_arming]
     stream = None
     if streamed:

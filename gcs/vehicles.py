@@ -85,6 +85,7 @@ class VehicleTelemetry:
     statustext: list = field(default_factory=list)
     statustext_id: int = 0  # id of the last STATUSTEXT, whose chunks are joined
     stale_samples: int = 0  # telemetry older than what we had, dropped
+    ekf_flags: int | None = None  # the newest EKF_STATUS_REPORT's flags (ArduPilot), once asked for
     last_packet_ns: int = 0  # arrival of the last packet taken from it (any message)
     foreign_packets: int = 0  # packets with its system id from another connection or address, dropped
     address_changes: int = 0  # times its replies moved to a new address (a restart on a new port)
@@ -327,6 +328,8 @@ class VehicleLinks:
             v.position_arrival_ms = self._arrival_ms(rx.arrival_ns)
         elif kind == "TIMESYNC":
             self._timesync(v, msg, rx)
+        elif kind == "EKF_STATUS_REPORT":
+            v.ekf_flags = int(msg.flags)
         elif kind == "COMMAND_ACK":
             v.acks[int(msg.command)] = (int(msg.result), rx.arrival_ns)
         elif kind == "PARAM_VALUE":

@@ -44,7 +44,8 @@ from protocol import impairment, zenoh_link
 
 from .autopilots import make_fleets
 from .autopilots.base import (
-    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
+    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, EKF_STATUS_REPORT_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
+    SYSTEM_TIME_ID,
 )
 from .clock import vehicle_clocks
 from .firmware.fleets import FLEETS as FIRMWARE_FLEETS, FirmwareFailed, FirmwareFleet, sensor_frame
@@ -679,6 +680,8 @@ class PlantServer:
             if self._due(i, SYSTEM_TIME_ID):
                 # The simulated world's UTC (a GPS would give it): the wall clock at our start plus sim time.
                 send(mavlink.MAVLink_system_time_message(int((self._epoch_s + self.sim_time) * 1e6), boot_ms[i]))
+            if self._due(i, EKF_STATUS_REPORT_ID):
+                send(v.ekf_status_report())
             if self._due(i, SYS_STATUS_ID):
                 send(mavlink.MAVLink_sys_status_message(0, 0, 0, int(min(1000, 1000 * self.stats.overruns / max(1, self.stats.ticks))),
                                                         16800, -1, -1, 0, 0, 0, 0, 0, 0))

@@ -37,6 +37,8 @@ class FakeVehicle(threading.Thread):
         self.type_masks = set()
         self.arm_refusals = behaviour.get("arm_refusals", 0)
         self.stop_event = threading.Event()
+        self.ekf_reports = False  # EKF_STATUS_REPORT asked for (ArduPilot)
+        self.started_s = time.monotonic()
 
     def run(self):
         next_hb = 0.0
@@ -46,6 +48,12 @@ class FakeVehicle(threading.Thread):
                 base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
                 self.endpoint.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base,
                                                                      self.mode, 4, 3), self.gcs)
+                if self.ekf_reports:
+                    # EKF3 in constant-position mode until GPS is fused (behaviour "ekf_position_after_s")
+                    fused = time.monotonic() - self.started_s >= self.behaviour.get("ekf_position_after_s", 0.0)
+                    flags = (mavlink.EKF_ATTITUDE | mavlink.EKF_POS_HORIZ_ABS if fused else
+                             mavlink.EKF_ATTITUDE | mavlink.EKF_CONST_POS_MODE)
+                    self.endpoint.send(mavlink.MAVLink_ekf_status_report_message(flags, 0, 0, 0, 0, 0), self.gcs)
             for rx in self.endpoint.receive():
                 self._handle(rx.message)
             time.sleep(0.001)
@@ -84,6 +92,7 @@ class FakeVehicle(threading.Thread):
     def _command(self, msg, px4):
         c = msg.command
         if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            self.ekf_reports |= int(msg.param1) == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
             self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
             self._reply(mavlink.MAVLink_attitude_quaternion_message(1, 1, 0, 0, 0, 0, 0, 0))
         elif c == mavlink.MAV_CMD_DO_SET_MODE:
@@ -146,6 +155,23 @@ def fleet():
 
 
 AP, PX = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, mavlink.MAV_AUTOPILOT_PX4
+
+
+def test_ardupilot_is_armed_only_once_its_ekf_has_an_absolute_position(fleet):
+    links, (v1, v2) = fleet([(1, AP, {"ekf_position_after_s": 1.5}), (2, AP, {})])
+    started = time.monotonic()
+    set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5, estimate_wait_s=10)
+    assert v1.armed and v2.armed and time.monotonic() - v1.started_s >= 1.5
+    assert v1.log.index("arm") > v1.log.index("set ATC_ANGLE_BOOST=0")
+    assert time.monotonic() - started < 5
+
+
+def test_an_ekf_that_never_has_a_position_is_an_error_naming_the_vehicle_and_nobody_arms(fleet):
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"ekf_position_after_s": 1e9})])
+    with pytest.raises(VehicleError, match=r"vehicle 2: EKF without an absolute horizontal position "
+                                           r"\(EKF_STATUS_REPORT flags 0x81\) after 1 s.*--estimate-wait 0"):
+        set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5, estimate_wait_s=1.0)
+    assert not v1.armed and not v2.armed and "arm" not in v1.log + v2.log
 
 
 def test_ardupilot_set_up_reads_modifies_and_writes_guid_options_and_turns_angle_boost_off(fleet):

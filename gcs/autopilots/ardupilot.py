@@ -17,13 +17,22 @@
 * Arming is refused (FAILED) while pre-arm checks fail; SITL's "Gyros inconsistent" lasts about
   20 s after boot (``AP_Arming::ins_gyros_consistent``), so refusals are retried.
 * A disarm is refused in the air unless forced (``AP_Arming_Copter::disarm``): see :mod:`gcs.setup`.
+* Armed before its EKF has an absolute position, ArduCopter flies on attitude alone: EKF3 in
+  ``AID_NONE`` fuses only a constant-position pseudo-measurement, with ``EK3_NOAID_M_NSE`` (10 m,
+  ``NavEKF3_core::FuseVelPosNED``), which does not hold the tilt estimate against the gyros' bias or
+  against the accelerations of flight. Measured on three SITL ArduCopters: their roll and pitch
+  estimates 0.25-0.35 degrees above the truth for as long as they flew so, all leaning the payload
+  the same way (a 15 cm offset). So the set-up waits until EKF_STATUS_REPORT says the EKF has an
+  absolute horizontal position (``EKF_POS_HORIZ_ABS``) and is out of constant-position mode
+  (``EKF_CONST_POS_MODE`` clear, ``NavEKF3_core::send_status_report``): GPS, or motion capture as
+  external navigation (``EK3_SRC1_POSXY`` 6), fused.
 """
 
 from __future__ import annotations
 
 import logging
 
-from protocol.mavlink_link import COPTER_MODES, GUIDED_NOGPS
+from protocol.mavlink_link import COPTER_MODES, GUIDED_NOGPS, mavlink
 
 from ..vehicles import VehicleError, VehicleLinks, VehicleTelemetry
 from .base import Autopilot
@@ -32,6 +41,7 @@ log = logging.getLogger("gcs")
 
 THRUST_AS_THRUST = 8  # GUID_OPTIONS bit 3
 GUID_TIMEOUT_DEFAULT_S = 3.0
+ESTIMATE_STATUS_RATE_HZ = 2.0
 
 
 class ArduPilot(Autopilot):
@@ -56,6 +66,17 @@ class ArduPilot(Autopilot):
         self.setpoint_timeout_s = max(float(timeout), 0.1)  # ModeGuided: max(GUID_TIMEOUT, 0.1)
         self.failsafe = f"after {self.setpoint_timeout_s:g} s without setpoints: level, holding its altitude, in GUIDED_NOGPS"
         self.settings = {"GUID_OPTIONS": wanted, "ATC_ANGLE_BOOST": 0, "GUID_TIMEOUT": self.setpoint_timeout_s}
+
+    def request_estimate_status(self, links: VehicleLinks, vid: int) -> None:
+        links.set_message_interval(vid, mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, ESTIMATE_STATUS_RATE_HZ)
+
+    def estimate_ready(self, v: VehicleTelemetry) -> str | None:
+        flags = v.ekf_flags
+        if flags is None:
+            return "no EKF_STATUS_REPORT"
+        if not flags & mavlink.EKF_POS_HORIZ_ABS or flags & mavlink.EKF_CONST_POS_MODE:
+            return f"EKF without an absolute horizontal position (EKF_STATUS_REPORT flags {flags:#x})"
+        return None
 
     def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
         self.set_mode(links, vid, "GUIDED_NOGPS", GUIDED_NOGPS)

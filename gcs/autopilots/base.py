@@ -34,6 +34,13 @@ class Autopilot:
     def configure(self, links: VehicleLinks, vid: int) -> None:
         """Read, set and verify the parameters the flight depends on; VehicleError if one cannot be."""
 
+    def request_estimate_status(self, links: VehicleLinks, vid: int) -> None:
+        """Ask for what :meth:`estimate_ready` reads (nothing to ask, for an autopilot it does not wait on)."""
+
+    def estimate_ready(self, v: VehicleTelemetry) -> str | None:
+        """None once the vehicle's state estimate is fit to fly on, else what it still lacks."""
+        return None
+
     def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
         """The mode that flies SET_ATTITUDE_TARGET; VehicleError if refused."""
         raise NotImplementedError

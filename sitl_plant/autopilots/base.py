@@ -32,8 +32,15 @@ ATTITUDE_QUATERNION_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
 LOCAL_POSITION_NED_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 ATTITUDE_TARGET_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
 SYSTEM_TIME_ID = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
+EKF_STATUS_REPORT_ID = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 STREAMED = (HEARTBEAT_ID, SYS_STATUS_ID, ATTITUDE_QUATERNION_ID, LOCAL_POSITION_NED_ID, ATTITUDE_TARGET_ID,
-            SYSTEM_TIME_ID)
+            SYSTEM_TIME_ID, EKF_STATUS_REPORT_ID)
+# An estimator that has everything: an emulated autopilot's estimate is the plant's truth
+# (ArduPilot's NavEKF3_core::send_status_report with GPS fused: attitude, velocities, relative and
+# absolute position, predicted positions; not constant-position mode).
+EKF_ALL_GOOD = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT | mavlink.EKF_POS_HORIZ_REL
+                | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_PRED_POS_HORIZ_REL
+                | mavlink.EKF_PRED_POS_HORIZ_ABS)
 
 
 @dataclass
@@ -90,6 +97,10 @@ class Autopilot:
     def attitude_target(self, boot_ms: int):
         """The ATTITUDE_TARGET echo of the setpoint in force, or None."""
         return None
+
+    def ekf_status_report(self):
+        """EKF_STATUS_REPORT, when asked for (SET_MESSAGE_INTERVAL): every estimate good, variances 0."""
+        return mavlink.MAVLink_ekf_status_report_message(EKF_ALL_GOOD, 0.0, 0.0, 0.0, 0.0, 0.0)
 
     def report(self) -> dict:
         """Counters for the plant's stats file."""

@@ -27,8 +27,8 @@ from protocol.mavlink_link import (
 from protocol.system import System, normalized_from_thrust
 
 from .base import (
-    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID, SYSTEM_TIME_ID,
-    Autopilot, Fleet, Setpoint, param_name, param_value,
+    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, EKF_STATUS_REPORT_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
+    SYSTEM_TIME_ID, Autopilot, Fleet, Setpoint, param_name, param_value,
 )
 from .ideal_law import compiled_moment
 from .rotations import level_attitude
@@ -60,7 +60,8 @@ class IdealAutopilot(Autopilot):
     def default_intervals(self, telemetry_rate_hz: float) -> dict[int, int]:
         telemetry = int(round(1e6 / telemetry_rate_hz))
         return {HEARTBEAT_ID: 1_000_000, SYS_STATUS_ID: 1_000_000, ATTITUDE_QUATERNION_ID: telemetry,
-                LOCAL_POSITION_NED_ID: telemetry, ATTITUDE_TARGET_ID: 100_000, SYSTEM_TIME_ID: 1_000_000}
+                LOCAL_POSITION_NED_ID: telemetry, ATTITUDE_TARGET_ID: 100_000, SYSTEM_TIME_ID: 1_000_000,
+                EKF_STATUS_REPORT_ID: -1}  # sent when asked for, as ArduPilot does
 
     @property
     def armed(self) -> bool:

@@ -125,7 +125,7 @@ def start_px4(px4_dir: Path, workdir: Path, instance: int, env: dict, log, etc: 
 # ArduPilot's SITL home (CMAC, Tools/autotest/locations.txt) at sea level: the plant's rotors know no
 # air density, and at CMAC's 584 m ArduCopter would scale its thrust by 1/0.945
 # (AP_MotorsMulticopter::get_compensation_gain).
-ARDUPILOT_HOME = "-35.363262,149.165237,0,0"
+ARDUPILOT_HOME = "-35.363262,149.165237,0,0"  # files/arducopter.parm's COMPASS_DEC is its declination: keep both
 # ArduPilot SITL paces itself to --speedup times real time when its physics answers at once
 # (SITL::Aircraft::sync_frame_time, SIM_SPEEDUP): at 1 it waits out the 20-30 s of simulated boot
 # before it can arm. It waits for the plant's answer to every servo packet all the same, so the
