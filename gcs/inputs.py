@@ -44,6 +44,27 @@ class InputHealth:
         return ages
 
 
+def reference_now(times: dict, vehicles: list, tolerance_s: float, held: bool) -> float:
+    """"Now" on the reference clock, for the ages of one control cycle: the newest input's time.
+
+    ``times`` maps input name -> newest sample time (s), as :meth:`InputHealth.update` takes it;
+    ``vehicles`` names the vehicles' entries. A vehicle's time counts only beyond the clock
+    mapping's ``tolerance_s``, so that a mapping a millisecond off cannot make this tick's payload
+    sample look old. With ``held`` (a lockstep plant holding its clock at this cycle's payload
+    sample until it is answered) no vehicle's counts at all: nothing can be newer than that tick,
+    and a vehicle that maps later has a mapping that runs ahead. Real ArduCopter's runs about 4 ms
+    ahead over UDP: its TIMESYNC answer is the request's receive time less the time the request and
+    the bytes queued behind it would take at the port's nominal baud
+    (``GCS_MAVLINK::timesync_receive_timestamp_ns``, AP_HAL_SITL ``UARTDriver::receive_time_constraint_us``),
+    a transmission a UDP link does not take. Taken for newer, it made every payload sample look
+    3 ms old, each cycle a gap flown on dead reckoning, whenever the mapping fell a millisecond later.
+    """
+    if held:
+        return max(t for name, t in times.items() if name not in vehicles)
+    return max(max(t for name, t in times.items() if name not in vehicles),
+               max(times[name] for name in vehicles) - tolerance_s)
+
+
 def links_from_vehicles(system, payload, positions: np.ndarray, velocities: np.ndarray):
     """Link directions and rates reconstructed from the vehicles' own positions and velocities (NED)."""
     return link_rates_from_vehicles(system.attach, system.link_length, payload.x0, payload.v0, payload.R0,

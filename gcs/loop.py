@@ -39,7 +39,7 @@ from protocol.system import System, allocation_rank, normalized_from_thrust
 from .clocks import ReferenceClock
 from .control import ControlError, Controller
 from .metrics import FlightLog, tracking_errors
-from .inputs import InputHealth, links_from_vehicles
+from .inputs import InputHealth, links_from_vehicles, reference_now
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict
 from .setup import disarm_all, give_signing_key, set_up, stream_rates
@@ -355,7 +355,8 @@ class FlightLoop:
         self.integral = PositionIntegral(gains.k_x0, gains.k_i0)  # off (k_i0 = 0) unless the system asks
         self.period = 1.0 / config.control_rate_hz
         self.next_tick_ns = 0  # when the first input of the next tick is expected (monotonic)
-        self.health = InputHealth(config.stale_after_s, ["payload", "links"] + [f"vehicle {v}" for v in self.ids])
+        self.vehicle_names = [f"vehicle {v}" for v in self.ids]  # their entries in the input times and ages
+        self.health = InputHealth(config.stale_after_s, ["payload", "links"] + self.vehicle_names)
         self.ending = False
         self.return_requested = False  # Ctrl-C once: end the trajectory now and land (see run)
         self.disarm_at = None
@@ -559,10 +560,9 @@ class FlightLoop:
             if not new_payload:
                 t += state_ms / 1000.0 - payload.header.sim_time
             times = self._times(payload, link_sample)
-            # "Now" is the newest input's time; a vehicle's counts only beyond the clock mapping's
-            # tolerance, so that a mapping a millisecond off cannot make this tick's payload look old.
-            newest_vehicle = max(times[f"vehicle {vid}"] for vid in self.ids) - CLOCK_TOLERANCE_MS / 1e3
-            ages = self.health.update(times, t, now=max(times["payload"], times["links"], newest_vehicle))
+            held = self.config.lockstep and new_payload and phase == zenoh_link.PHASE_FLYING
+            now = reference_now(times, self.vehicle_names, CLOCK_TOLERANCE_MS / 1e3, held)
+            ages = self.health.update(times, t, now=now)
             self._check_lost(t, ages)
             if self._end_sequence(t):
                 continue

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gcs.clocks import ReferenceClock, VehicleClock
+from gcs.inputs import InputHealth, reference_now
 from protocol import zenoh_link
 from sitl_plant.clock import BootClock, vehicle_clocks
 
@@ -101,3 +102,23 @@ def test_a_stamped_sample_says_how_old_it_is_however_late_it_arrived():
     inputs.payload_arrival_ns = time.monotonic_ns()  # decoded just now, but measured 30 ms ago
     inputs.payload_stamp_s = time.time() - 0.030
     assert clock.now_s() == pytest.approx(10.030, abs=2e-3)
+
+
+def test_a_vehicle_mapped_ahead_of_a_held_lockstep_tick_does_not_age_the_payload():
+    """Real ArduCopter's clock maps about 4 ms ahead over UDP (gcs.inputs.reference_now): in a lockstep
+    tick the plant holds, that must not make the tick's own payload sample look old (a gap)."""
+    names = ["vehicle 1", "vehicle 2"]
+    times = {"payload": 10.0, "links": 10.0, "vehicle 1": 10.005, "vehicle 2": 10.004}
+    now = reference_now(times, names, 0.002, held=True)
+    ages = InputHealth(0.1, list(times)).update(times, 0.0, now=now)
+    assert now == 10.0 and ages["payload"] == 0.0 and ages["links"] == 0.0
+    assert ages["vehicle 1"] == pytest.approx(-0.005)  # ahead: no lag to bring it up over
+    # Not held (real time, or a cycle without a new payload sample): the same times say the payload
+    # sample is 3 ms behind the vehicles, past half a 5 ms period.
+    assert reference_now(times, names, 0.002, held=False) == pytest.approx(10.003)
+    # Within the mapping's tolerance a vehicle does not count, held or not.
+    near = {**times, "vehicle 1": 10.002, "vehicle 2": 10.001}
+    assert reference_now(near, names, 0.002, held=False) == 10.0
+    # A payload sample newer than every vehicle's is now, held or not.
+    late = {**times, "payload": 10.01, "links": 10.01}
+    assert reference_now(late, names, 0.002, held=False) == reference_now(late, names, 0.002, held=True) == 10.01
