@@ -34,6 +34,9 @@ from protocol import zenoh_link
 # exchange every 0.2 s this is the last second: long enough to ride out a few slow replies,
 # short enough that a crystal's drift (100 ppm at worst: 0.1 ms in a second) does not matter.
 SYNC_WINDOW = 5
+# Lockstep ticks over which a mapping's lead is measured (VehicleClock.observe_held_tick): 80 ms at
+# 200 Hz, so a jump of the TIMESYNC mapping is followed within eight ticks.
+LEAD_WINDOW = 16
 
 
 class ReferenceClock:
@@ -92,6 +95,10 @@ class VehicleClock:
     # Every round trip of the flight (s), for the link's latency figures: 5 Hz, so 3000 in 10 minutes.
     round_trips: list = field(default_factory=list)
     offset_s: float = 0.0  # how far the vehicle's clock is ahead of the reference clock (s), once synced
+    # How far the TIMESYNC mapping runs ahead of a lockstep plant's ticks (whole ms, >= 0), and the
+    # excesses it is the median of (observe_held_tick).
+    lead_ms: int = 0
+    excesses: deque = field(default_factory=lambda: deque(maxlen=LEAD_WINDOW))
 
     def on_reply(self, tc1_ns: int, ts1_ns: int, reply_reference_s: float) -> None:
         """A TIMESYNC answer to our request ``ts1_ns`` (reference ns), in at ``reply_reference_s``."""
@@ -126,14 +133,30 @@ class VehicleClock:
         return {"offset_s": self.offset_s if self.synced else None, "round_trip_s": self.round_trip_s,
                 "timesync_replies": self.replies, "round_trip_ms": spread}
 
+    def observe_held_tick(self, excess_ms: int) -> None:
+        """A lockstep tick the plant holds: the vehicle's newest sample maps ``excess_ms`` past it.
+
+        The plant holds its clock at that tick until it is answered, so no sample can be newer: a
+        positive excess is the mapping running ahead. Real ArduCopter's does, by 1-6 ms over UDP: its
+        TIMESYNC answer is the request's receive time less the time the request and the bytes queued
+        behind it would take at the port's nominal baud (``GCS_MAVLINK::timesync_receive_timestamp_ns``,
+        AP_HAL_SITL ``UARTDriver::receive_time_constraint_us``), a transmission UDP does not take.
+        Uncorrected, a cycle flown on the vehicles' telemetry took a tick that far ahead, and every
+        payload sample after it looked already commanded. The lead is the median excess of the last
+        ``LEAD_WINDOW`` ticks; a negative excess (a sample from an earlier tick: a slow or delayed
+        link) counts as none, so a lagging vehicle is never made to look fresh.
+        """
+        self.excesses.append(max(0, int(excess_ms) + self.lead_ms))
+        self.lead_ms = int(np.median(self.excesses))
+
     def reference_ms(self, boot_ms: int) -> int:
         """The reference time (whole ms) of a sample stamped ``boot_ms`` on the vehicle's clock.
 
         ``time_boot_ms`` is truncated to the millisecond, so the sample was taken in
         ``[boot_ms, boot_ms + 1)``: its middle is mapped.
         """
-        return int(round(boot_ms + 0.5 - 1e3 * self.offset_s))
+        return int(round(boot_ms + 0.5 - 1e3 * self.offset_s)) - self.lead_ms
 
     def boot_ms(self, reference_ms: float) -> int:
         """The vehicle's clock (whole ms) at reference time ``reference_ms``."""
-        return int(round(reference_ms + 1e3 * self.offset_s))
+        return int(round(reference_ms + 1e3 * self.offset_s)) + self.lead_ms

@@ -524,6 +524,12 @@ class FlightLoop:
             # a tick is commanded once: a payload sample of a tick already commanded is only stored
             new_payload = (payload.header.seq > self.last_payload_seq
                            and int(round(payload.header.sim_time * 1000)) > self.last_cycle_ms)
+            if (self.config.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING
+                    and self.last_phase != zenoh_link.PHASE_FLYING and payload.header.seq > self.last_payload_seq):
+                # The flight's first tick, which the plant holds until it is answered: commanded whatever
+                # tick a cycle before it took from the vehicles' telemetry (their clocks' mapping, before
+                # the flight, is only as good as real-time exchanges with a held firmware make it).
+                new_payload = True
             newest_attitude_ms = max(v.attitude_time_ms for v in self.vehicles)
             new_attitude = (newest_attitude_ms - CLOCK_TOLERANCE_MS
                             > max(self.last_cycle_ms, int(round(payload.header.sim_time * 1000))))
@@ -543,6 +549,8 @@ class FlightLoop:
                     self.counts["missed"] += max(0, payload.header.seq - self.last_payload_seq - 1)
                 self.last_payload_seq = payload.header.seq
                 state_ms = int(round(payload.header.sim_time * 1000))
+                if self.config.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
+                    self._measure_clock_leads(state_ms)
             else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
                 self.counts["fallback_cycles"] += 1
                 state_ms = newest_attitude_ms
@@ -567,6 +575,13 @@ class FlightLoop:
             if self._end_sequence(t):
                 continue
             self._cycle(t, state_ms, payload, link_sample, ages, phase)
+
+    def _measure_clock_leads(self, tick_ms: int) -> None:
+        """A lockstep tick the plant holds: how far each vehicle's clock mapping runs past it
+        (:meth:`gcs.clocks.VehicleClock.observe_held_tick`)."""
+        for vid, v in zip(self.ids, self.vehicles):
+            if v.clock.synced and v.attitude_boot_ms >= 0:
+                v.clock.observe_held_tick(v.attitude_time_ms - tick_ms)
 
     def _sync_clocks_exactly(self) -> None:
         """At the start of a lockstep flight: map every vehicle's clock before the first setpoint.
