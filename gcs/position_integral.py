@@ -11,6 +11,13 @@ through the reference: the law tracks ``x0d - (k_i0 / k_x0) integral(e)``, which
 ``-m0 k_i0 integral(e)`` to (Fd) and leaves the rest of the law, its feed-forward and its
 exact derivatives untouched (they depend on the reference's derivatives, not on its position).
 
+The gain may differ per axis (``k_i0 = [north, east, down]``). Once three ArduCopters' tilt bias was
+removed (docs/ground_controller_on_autopilots.md) what was left was vertical: the payload hung 1.7 cm
+low, a thrust shortfall of a fraction of a per cent (one candidate: ArduCopter hands its motors a
+PWM truncated to the microsecond, ``AP_MotorsMulticopter::output_to_pwm`` returning a float as
+``int16_t``). Integrated on the vertical alone it goes (1.6 cm RMS, from 2.3); integrated on every axis
+too (0.3), the slow horizontal loop's third pole swung the payload by 2 cm (3.2 cm RMS).
+
 The closed loop of the payload position is then ``s^3 + k_v0 s^2 + k_x0 s + k_i0``, stable for
 ``k_i0 < k_v0 k_x0`` (Routh); the system description checks that. The shift is held to
 ``LIMIT_M`` so that a long transient (take-off, a gust of lost samples) cannot wind it up.
@@ -33,13 +40,14 @@ CLIP_M = 0.05
 class PositionIntegral:
     """The payload position error integrated over the flight, as a shift of the reference."""
 
-    def __init__(self, k_x0: float, k_i0: float):
-        self.ratio = k_i0 / k_x0
+    def __init__(self, k_x0: float, k_i0):
+        """``k_i0``: one gain for every axis, or three (north, east, down)."""
+        self.ratio = np.broadcast_to(np.asarray(k_i0, dtype=float), (3,)) / k_x0
         self.shift = np.zeros(3)  # m, NED: subtracted from the reference position
 
     @property
     def active(self) -> bool:
-        return self.ratio > 0.0
+        return bool(self.ratio.any())
 
     def update(self, error: np.ndarray, dt: float) -> None:
         """Integrate the payload position error ``x0 - x0d`` (m, NED) over ``dt`` s."""

@@ -51,8 +51,9 @@ class ControllerGains:
     ``k_x0, k_v0`` [1/s², 1/s] position and velocity of the payload (they multiply
     ``m0``); ``k_R0, k_Omega0`` [N·m, N·m·s] payload attitude; ``k_q, k_omega``
     [1/s², 1/s] link direction. ``k_i0`` [1/s³], optional (0: the paper's PD): integral action
-    on the payload position, for the constant forces real vehicles add (gcs/position_integral.py);
-    the payload's loop ``s³ + k_v0 s² + k_x0 s + k_i0`` is stable only for ``k_i0 < k_x0 k_v0``.
+    on the payload position, for the constant forces real vehicles add (gcs/position_integral.py),
+    one number for every axis or three (north, east, down); the payload's loop on each axis,
+    ``s³ + k_v0 s² + k_x0 s + k_i0``, is stable only for ``k_i0 < k_x0 k_v0``.
     """
 
     k_x0: float
@@ -61,16 +62,26 @@ class ControllerGains:
     k_Omega0: float
     k_q: float
     k_omega: float
-    k_i0: float = 0.0
+    k_i0: float | tuple[float, float, float] = 0.0
 
     def __post_init__(self):
         for name in ("k_x0", "k_v0", "k_R0", "k_Omega0", "k_q", "k_omega"):
             _require_positive(f"controller.{name}", getattr(self, name))
-        if not (np.isfinite(self.k_i0) and self.k_i0 >= 0.0):
-            raise SystemConfigError("controller.k_i0", f"must be finite and >= 0, got {self.k_i0}")
-        if self.k_i0 >= self.k_x0 * self.k_v0:
-            raise SystemConfigError("controller.k_i0", f"{self.k_i0:g} >= k_x0 * k_v0 = {self.k_x0 * self.k_v0:g}: the "
-                                    "payload's position loop s^3 + k_v0 s^2 + k_x0 s + k_i0 would be unstable")
+        axes = self.k_i0_axes
+        if axes.shape != (3,):
+            raise SystemConfigError("controller.k_i0", f"one number or three (north, east, down), got {self.k_i0!r}")
+        for k in axes:
+            if not (np.isfinite(k) and k >= 0.0):
+                raise SystemConfigError("controller.k_i0", f"must be finite and >= 0, got {self.k_i0}")
+            if k >= self.k_x0 * self.k_v0:
+                raise SystemConfigError("controller.k_i0", f"{k:g} >= k_x0 * k_v0 = {self.k_x0 * self.k_v0:g}: the "
+                                        "payload's position loop s^3 + k_v0 s^2 + k_x0 s + k_i0 would be unstable")
+
+    @property
+    def k_i0_axes(self) -> np.ndarray:
+        """``k_i0`` on each axis (north, east, down)."""
+        return np.broadcast_to(np.asarray(self.k_i0, dtype=float), (3,)) if np.ndim(self.k_i0) == 0 \
+            else np.asarray(self.k_i0, dtype=float)
 
 
 @dataclass(frozen=True, slots=True)
@@ -386,10 +397,13 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
 
         ctrl = _table(doc, "controller", source)
         _known_keys(ctrl, ControllerGains.__slots__, "controller", source)
-        optional = {"k_i0"}
+        integral = {}
+        if isinstance(ctrl.get("k_i0"), list):
+            integral["k_i0"] = tuple(_vector(ctrl["k_i0"], 3, "controller.k_i0", source))
+        elif "k_i0" in ctrl:
+            integral["k_i0"] = _number(ctrl, "k_i0", "controller", source)
         controller_gains = ControllerGains(
-            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__
-               if k not in optional or k in ctrl}
+            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__ if k != "k_i0"}, **integral
         )
         ap = _table(doc, "autopilot", source)
         _known_keys(ap, AttitudeGains.__slots__, "autopilot", source)

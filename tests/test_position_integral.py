@@ -51,3 +51,30 @@ def test_without_k_i0_nothing_is_shifted():
     assert not integral.active
     reference = figure_eight().at(1.0)
     assert integral.apply(reference) is reference
+
+
+def test_k_i0_per_axis_integrates_only_the_axes_given():
+    gains = ControllerGains(**GAINS, k_i0=(0.0, 0.0, 0.5))
+    np.testing.assert_array_equal(gains.k_i0_axes, [0.0, 0.0, 0.5])
+    np.testing.assert_array_equal(ControllerGains(**GAINS, k_i0=0.45).k_i0_axes, [0.45] * 3)
+    with pytest.raises(SystemConfigError, match="k_x0 \\* k_v0 = 5.6"):
+        ControllerGains(**GAINS, k_i0=(0.0, 6.0, 0.5))  # each axis is its own third-order loop
+    with pytest.raises(SystemConfigError, match="one number or three"):
+        ControllerGains(**GAINS, k_i0=(0.1, 0.2))
+    integral = PositionIntegral(k_x0=2.0, k_i0=gains.k_i0)
+    assert integral.active
+    for _ in range(200):  # 1 s at 200 Hz
+        integral.update(np.array([0.02, -0.01, 0.03]), 0.005)
+    np.testing.assert_allclose(integral.shift, [0.0, 0.0, 0.25 * 0.03], rtol=1e-12)
+    assert not PositionIntegral(k_x0=2.0, k_i0=(0.0, 0.0, 0.0)).active
+
+
+def test_k_i0_per_axis_loads_from_a_system_description(tmp_path):
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "protocol" / "systems" / "lee2014.toml").read_text().replace("k_omega = 20.0", "k_omega = 20.0\nk_i0 = [0, 0, 0.3]")
+    (tmp_path / "s.toml").write_text(text)
+    assert load_system(str(tmp_path / "s.toml")).controller_gains.k_i0 == (0.0, 0.0, 0.3)
+    (tmp_path / "bad.toml").write_text(text.replace("k_i0 = [0, 0, 0.3]", "k_i0 = [0, 0.3]"))
+    with pytest.raises(SystemConfigError, match="controller.k_i0"):
+        load_system(str(tmp_path / "bad.toml"))
