@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from gcs.clocks import ReferenceClock, VehicleClock
+from gcs.clocks import LEAD_WINDOW, ReferenceClock, VehicleClock
 from gcs.inputs import InputHealth, reference_now
 from protocol import zenoh_link
 from sitl_plant.clock import BootClock, vehicle_clocks
@@ -122,3 +122,29 @@ def test_a_vehicle_mapped_ahead_of_a_held_lockstep_tick_does_not_age_the_payload
     # A payload sample newer than every vehicle's is now, held or not.
     late = {**times, "payload": 10.01, "links": 10.01}
     assert reference_now(late, names, 0.002, held=False) == reference_now(late, names, 0.002, held=True) == 10.01
+
+
+def test_a_mapping_that_runs_ahead_of_held_ticks_is_corrected_and_a_lagging_one_is_not():
+    """gcs.clocks.VehicleClock.observe_held_tick: in lockstep no sample can be newer than the tick the
+    plant holds, so a vehicle that maps past it (ArduCopter over UDP: 1-9 ms) has a mapping that leads."""
+    clock = VehicleClock()
+    clock.on_reply(tc1_ns=int(41.094292e9), ts1_ns=int(40.0e9), reply_reference_s=40.0)  # offset 1.094292 s, as measured
+    boot = lambda tick_ms, lead: int(tick_ms + 1e3 * clock.offset_s) + lead  # noqa: E731  a sample of that tick
+    for k, excess in enumerate([4, 4, 6, 3, 4, -1, 4, 4, 5]):  # the firmware's send phase jitters
+        tick = 41_000 + 5 * k
+        clock.observe_held_tick(clock.reference_ms(boot(tick, excess)) - tick)
+    assert clock.lead_ms == 4
+    assert clock.reference_ms(boot(42_000, 4)) == 42_000  # this tick's sample maps onto it again
+    assert clock.boot_ms(42_000) == boot(42_000, 4)  # and the setpoints' stamps are the inverse
+    # A mapping that jumps a millisecond later is followed within half the window.
+    for k in range(LEAD_WINDOW // 2 + 1):
+        tick = 43_000 + 5 * k
+        clock.observe_held_tick(clock.reference_ms(boot(tick, 5)) - tick)
+    assert clock.lead_ms == 5
+    # A vehicle whose samples lag (a slow or delayed link: 20 ms behind) is not made to look fresh.
+    lagging = VehicleClock()
+    lagging.on_reply(tc1_ns=int(41.094292e9), ts1_ns=int(40.0e9), reply_reference_s=40.0)
+    for k in range(LEAD_WINDOW):
+        tick = 41_000 + 5 * k
+        lagging.observe_held_tick(lagging.reference_ms(int(tick - 20 + 1e3 * lagging.offset_s)) - tick)
+    assert lagging.lead_ms == 0
