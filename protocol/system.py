@@ -38,6 +38,12 @@ from .geometry import hat
 from .mavlink_connections import ConnectionSpec, ConnectionStringError, conflict, parse_connection
 
 MIN_VEHICLES = 3
+# cond(P) = sigma_max / sigma_min of the allocation matrix (its 2-norm condition number, P in SI: the
+# moment rows in metres). Above this the points are degenerate in all but name: some payload force
+# or moment then takes link forces a million times larger than another of the same size, and the
+# minimum-norm allocation (gcs/control.py) amplifies round-off and noise by as much. The packaged
+# systems are at 2 to 3.5 (tests/test_scale.py); rank(P) < 6 is refused before this is looked at.
+MAX_ALLOCATION_CONDITION = 1e6
 # The autopilot personalities a vehicle can have (sitl_plant/autopilots: one each); "ideal" is the
 # paper's attitude law, the others behave as ArduCopter and PX4 do (README: Autopilot profiles).
 AUTOPILOTS = ("ideal", "ardupilot", "px4")
@@ -208,6 +214,14 @@ class System:
                 f"rank(P) = {rank} < 6 (the paper's condition (A1)): the attachment points cannot "
                 "produce every payload force and moment; use at least 3 points not on one line",
             )
+        condition = _condition(p)
+        if not condition <= MAX_ALLOCATION_CONDITION:
+            raise SystemConfigError(
+                "vehicle.attach_m",
+                f"cond(P) = {condition:.3g} > {MAX_ALLOCATION_CONDITION:.0e}: the attachment points are nearly "
+                "degenerate (nearly on one line, or all but a few at one point), so some payload force or moment "
+                f"needs link forces {condition:.3g} times larger than another; spread the points apart",
+            )
         for name in shapes:
             getattr(self, name).setflags(write=False)
         self.payload_inertia.setflags(write=False)
@@ -233,6 +247,13 @@ class System:
     def n(self) -> int:
         """Number of vehicles."""
         return self.attach.shape[0]
+
+    @property
+    def allocation_condition(self) -> float:
+        """cond(P): the 2-norm condition number sigma_max / sigma_min of :attr:`allocation` (P in SI, its
+        moment rows in metres, so the number depends on the payload's size as well as its shape).
+        lee2014: 3.16; at most :data:`MAX_ALLOCATION_CONDITION` in a valid system."""
+        return _condition(self.allocation)
 
     @property
     def total_mass(self) -> float:
@@ -288,6 +309,19 @@ def allocation_rank(attach: np.ndarray) -> int:
     """rank(P) of the vehicles attached at ``attach`` (k, 3); the paper's (A1) needs 6."""
     attach = np.asarray(attach, dtype=float).reshape(-1, 3)
     return int(np.linalg.matrix_rank(allocation_matrix(attach))) if attach.shape[0] else 0
+
+
+def allocation_condition(attach: np.ndarray) -> float:
+    """cond(P) (sigma_max / sigma_min; inf below rank 6) of the vehicles attached at ``attach`` (k, 3), m."""
+    attach = np.asarray(attach, dtype=float).reshape(-1, 3)
+    return _condition(allocation_matrix(attach)) if attach.shape[0] else float("inf")
+
+
+def _condition(p: np.ndarray) -> float:
+    sigma = np.linalg.svd(p, compute_uv=False)  # P is (6, 3n), n >= 2: six singular values
+    if sigma.size < 6 or sigma[-1] <= 0.0:
+        return float("inf")
+    return float(sigma[0] / sigma[-1])
 
 
 def allocation_matrix(attach: np.ndarray) -> np.ndarray:

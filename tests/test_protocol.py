@@ -15,7 +15,8 @@ from protocol.geometry import (
 )
 from protocol.state import resting_state
 from protocol.system import (
-    box_inertia, load_system, normalized_from_thrust, packaged_systems, system_from_dict, thrust_from_normalized,
+    MAX_ALLOCATION_CONDITION, allocation_condition, allocation_matrix, box_inertia, load_system, normalized_from_thrust,
+    packaged_systems, system_from_dict, thrust_from_normalized,
 )
 
 
@@ -87,6 +88,33 @@ def test_collinear_attachments_fail_rank_condition(doc):
         v["attach_m"] = [0.5 * (i - 1), 0.0, 0.0]
     with pytest.raises(SystemConfigError, match=r"rank\(P\) = 5 < 6"):
         system_from_dict(doc)
+
+
+def test_allocation_condition_number_is_reported():
+    s = load_system("lee2014")
+    sigma = np.linalg.svd(s.allocation, compute_uv=False)
+    assert s.allocation_condition == pytest.approx(sigma[0] / sigma[-1]) == pytest.approx(np.linalg.cond(s.allocation))
+    assert s.allocation_condition == pytest.approx(3.1575, abs=1e-4)  # lee2014's three points, P in metres
+    assert allocation_condition(s.attach) == s.allocation_condition
+    assert allocation_condition(s.attach[:2]) > 1e12 and allocation_condition(np.zeros((0, 3))) == np.inf  # rank < 6
+
+
+@pytest.mark.parametrize("offset_m, accepted", [(1e-5, True), (1e-7, False)])
+def test_nearly_collinear_attachments_are_refused_by_their_condition_number(doc, offset_m, accepted):
+    """Rank 6 in floating point, but nearly on one line: at 0.1 um off the line cond(P) is 1.26e7 and
+    the system is refused with the number in the message; at 10 um (1.26e5) it loads."""
+    for v, y in zip(doc["vehicle"], (0.0, offset_m, -offset_m)):
+        v["attach_m"] = [0.5 if y == 0.0 else -0.5, y, -0.1]
+    if accepted:
+        s = system_from_dict(doc)
+        assert np.linalg.matrix_rank(s.allocation) == 6
+        assert 1e4 < s.allocation_condition < MAX_ALLOCATION_CONDITION
+        return
+    attach = np.array([v["attach_m"] for v in doc["vehicle"]])
+    assert np.linalg.matrix_rank(allocation_matrix(attach)) == 6  # the rank check alone would let it through
+    with pytest.raises(SystemConfigError, match=r"cond\(P\) = 1\.26e\+07 > 1e\+06.*nearly degenerate") as info:
+        system_from_dict(doc)
+    assert info.value.field == "vehicle.attach_m"
 
 
 def test_duplicate_ids_rejected(doc):
