@@ -17,7 +17,7 @@ def describe_system(system: System) -> str:
     lines = [
         f"system {system.name}: {system.n} vehicles, payload {system.payload_mass} kg, total {system.total_mass:.3f} kg",
         f"  payload inertia diag (kg m^2): {np.round(np.diag(system.payload_inertia), 5).tolist()}",
-        f"  rank(P) = {np.linalg.matrix_rank(system.allocation)}",
+        f"  rank(P) = {np.linalg.matrix_rank(system.allocation)}, cond(P) = {system.allocation_condition:.4g}",
     ]
     for i in range(system.n):
         lines.append(

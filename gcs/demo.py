@@ -135,6 +135,7 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
     summary = result.summary(config.duration_s)
     vehicles = plant_stats.get("vehicles", [])
     summary.update({
+        "allocation_condition": config.system.allocation_condition,  # cond(P) of the system flown (protocol/system.py)
         "lockstep": config.lockstep,
         "impairment": plant_stats.get("impairment"),
         "compensated_delay_s": compensation_s(config),
@@ -175,6 +176,7 @@ def format_summary(summary: dict) -> str:
     lat = summary.get("loop_latency_ms") or {}
     rows = [
         ("outcome", summary["outcome"]),
+        ("allocation cond(P)", _fmt(summary.get("allocation_condition"))),
         ("payload position RMS (last 10 s)", _fmt(summary.get("payload_position_rms_m"), "m")),
         ("max payload attitude error Psi_0", _fmt(summary.get("payload_attitude_error_max"))),
         ("max link direction error Psi_q", _fmt(summary.get("link_direction_error_max"))),
