@@ -64,7 +64,8 @@ def test_packaged_systems_follow_the_scaling_rule(n):
     assert min(gaps) == pytest.approx(PITCH_M)
     # vehicles, links, limits and the vehicles' attitude loop: lee2014's
     for name in ("vehicle_mass", "link_length", "max_thrust", "max_moment", "yaw_reference", "thrust_expo"):
-        np.testing.assert_array_equal(getattr(s, name), np.broadcast_to(getattr(LEE, name)[0], getattr(s, name).shape), name)
+        mine_v = getattr(s, name)
+        np.testing.assert_array_equal(mine_v, np.broadcast_to(getattr(LEE, name)[0], mine_v.shape), name)
     np.testing.assert_array_equal(s.vehicle_inertia, np.broadcast_to(LEE.vehicle_inertia[0], (n, 3, 3)))
     assert s.attitude_gains == LEE.attitude_gains and s.vehicle_ids.tolist() == list(range(1, n + 1))
     # controller: lee2014's, the payload attitude gains scaled by the inertia about x
@@ -73,12 +74,14 @@ def test_packaged_systems_follow_the_scaling_rule(n):
     ratio = s.payload_inertia[0, 0] / LEE.payload_inertia[0, 0]
     assert mine.k_R0 == pytest.approx(ratio * lee.k_R0, rel=1e-4)
     assert mine.k_Omega0 == pytest.approx(ratio * lee.k_Omega0, rel=1e-4)
-    # no payload attitude axis faster than lee2014's fastest (roll, 4.34 rad/s)
-    assert np.sqrt(mine.k_R0 / np.diag(s.payload_inertia)).max() <= np.sqrt(lee.k_R0 / LEE.payload_inertia[0, 0]) * (1 + 1e-4)  # gains written to 5 digits
+    # no payload attitude axis faster than lee2014's fastest (roll, 4.34 rad/s); the gains are written to 5 digits
+    fastest = np.sqrt(lee.k_R0 / LEE.payload_inertia[0, 0])
+    assert np.sqrt(mine.k_R0 / np.diag(s.payload_inertia)).max() <= fastest * (1 + 1e-4)
 
 
 def test_allocation_condition_stays_modest_as_n_grows():
-    conditions = {3: LEE.allocation_condition} | {n: load_system(name).allocation_condition for n, name in SCALED.items()}
+    conditions = {3: LEE.allocation_condition}
+    conditions |= {n: load_system(name).allocation_condition for n, name in SCALED.items()}
     print("cond(P) by n:", {n: round(c, 3) for n, c in conditions.items()})
     assert all(np.linalg.matrix_rank(load_system(name).allocation) == 6 for name in SCALED.values())
     assert max(conditions.values()) < CONDITION_BOUND, conditions
