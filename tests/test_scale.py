@@ -19,9 +19,8 @@ each bound; there is no mode where the plant's vehicles share one port).
 
 Wall times measured (2 cores shared with another engineer's test runs, load average 2 to 7; warm
 numba cache), one flight each, start-up and landing included: n = 6 about 38 s in either layout,
-n = 12 56 s (shared) and 68 s (per_vehicle); the four flights add 3 min 21 s to the suite (24 s
-and 46 to 110 s for n = 6 and 12 in runs by hand). lee2014_n24 is not flown here: one flight took
-80 s (docs/scale.md).
+n = 12 56 s (shared) and 68 s (per_vehicle); the two flown here add about 100 s to the suite.
+lee2014_n24 is not flown here: one flight took 80 s (docs/scale.md).
 """
 
 from __future__ import annotations
@@ -92,8 +91,13 @@ def _per_vehicle_ports(system, ports):
     return dataclasses.replace(system, connections=tuple(parse_connection(f"udpout:127.0.0.1:{p}") for p in ports))
 
 
-@pytest.mark.parametrize("layout", ["shared", "per_vehicle"])
-@pytest.mark.parametrize("n", [6, 12])
+# RMS over [10, 20] s measured in both layouts (identical to the digit): n = 6 0.128 mm, n = 12 0.147 mm.
+# The test holds each to three times that, as well as to issue 13's 1 mm.
+MEASURED_RMS_M = {6: 0.128e-3, 12: 0.147e-3}
+
+
+# Two flights cover both sizes and both layouts (all four combinations were flown: docs/scale.md).
+@pytest.mark.parametrize("n, layout", [(6, "per_vehicle"), (12, "shared")])
 def test_many_vehicles_fly_the_figure_eight_in_lockstep(tmp_path, n, layout):
     name = SCALED[n]
     system = load_system(name)
@@ -119,6 +123,7 @@ def test_many_vehicles_fly_the_figure_eight_in_lockstep(tmp_path, n, layout):
     assert summary["outcome"] == "landed", summary
     assert tuple(summary["window_s"]) == (10.0, 20.0)
     assert summary["payload_position_rms_m"] <= 1e-3, summary
+    assert summary["payload_position_rms_m"] <= 3 * MEASURED_RMS_M[n], summary
     assert states["tension"][after_2s].min() > 0.0
     assert summary["setpoints_rejected"] == 0 and summary["lockstep_timeouts"] == 0, summary
     assert summary["allocation_condition"] == pytest.approx(system.allocation_condition)
