@@ -503,11 +503,19 @@ class VehicleLinks:
                      what="arm" if arm else "disarm")
 
     def set_param(self, system_id: int, name: str, value: float, timeout_s: float = COMMAND_TIMEOUT_S,
-                  retries: int = COMMAND_RETRIES) -> bool:
+                  retries: int = COMMAND_RETRIES, integer: bool = False) -> bool:
         """PARAM_SET (retried) and wait for the PARAM_VALUE echo; False if the vehicle did not confirm
-        (no echo, a PARAM_ERROR, or an echo of another value)."""
-        msg = mavlink.MAVLink_param_set_message(system_id, AUTOPILOT_COMPONENT_ID, name.encode(), float(value),
-                                                mavlink.MAV_PARAM_TYPE_REAL32)
+        (no echo, a PARAM_ERROR, or an echo of another value).
+
+        ``integer``: an INT32 parameter. PX4 refuses a PARAM_SET whose type is not the parameter's
+        (MAV_PARAM_ERROR_TYPE_MISMATCH, ``MavlinkParametersManager::handle_message``) and reads an
+        integer's bytes from the float field; ArduPilot casts every value to float whatever the type."""
+        param_type, wire = mavlink.MAV_PARAM_TYPE_REAL32, float(value)
+        if integer:
+            param_type = mavlink.MAV_PARAM_TYPE_INT32
+            if self.vehicles[system_id].autopilot == mavlink.MAV_AUTOPILOT_PX4:
+                wire = struct.unpack("<f", struct.pack("<i", int(value)))[0]
+        msg = mavlink.MAVLink_param_set_message(system_id, AUTOPILOT_COMPONENT_ID, name.encode(), wire, param_type)
         echoed = self._param_exchange(system_id, name, msg, timeout_s, retries)
         return echoed is not None and math.isclose(echoed, value, rel_tol=1e-6, abs_tol=1e-6)
 

@@ -120,6 +120,30 @@ def test_a_mixed_fleet_of_ardupilot_px4_and_an_emulated_vehicle(tmp_path):
     assert [f["kind"] for f in stats["firmware"]] == ["ardupilot", "px4"]
 
 
+@needs_ardupilot
+def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_floor_and_lands(tmp_path):
+    """The ground controller as it is, against three real ArduCopters (issue 11's row "three real
+    ArduCopter firmwares", floor 2 cm): the set-up (GUID_OPTIONS, ATC_ANGLE_BOOST, GUID_TIMEOUT set
+    and verified, each EKF with an absolute position), the paper's figure-eight from its start at rest,
+    the return and the landing. Measured: 1.60 cm RMS over [10, 20] s, 0 fallback and dead-reckoning
+    cycles, 3 lockstep timeouts (the firmwares' clocks map 1-9 ms ahead of the plant's ticks:
+    gcs.clocks.VehicleClock.observe_held_tick); about 2 min here."""
+    summary = run_demo(DemoConfig(system=load_system("lee2014_ardupilot"), system_name="lee2014_ardupilot",
+                                  duration_s=20.0, lockstep=True, out=tmp_path, plots=False, progress=False,
+                                  plant_args=("--firmware", "ardupilot"), initial_position=(0.0, 4.2, -0.5)))
+    plant = json.loads((tmp_path / "plant_stats.json").read_text())
+    assert summary["outcome"] == "landed", (summary["outcome"], summary["input_events"], plant["outcome"])
+    assert tuple(summary["window_s"]) == (10.0, 20.0)
+    assert summary["payload_position_rms_m"] <= 0.02, summary["payload_position_rms_m"]
+    log = np.load(tmp_path / "states.npz")
+    assert log["tension"][log["t"] >= 2.0].min() > 0.0
+    counters = summary["input_counters"]
+    # A clock mapping taken for newer telemetry turned every cycle into a gap flown on dead reckoning.
+    assert counters["dead_reckoning_cycles"] == 0 and counters["fallback_cycles"] <= 10, counters
+    assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
+    assert not any(v["armed"] for v in plant["vehicles"])
+
+
 @needs_px4
 def test_gcs_fly_sets_up_three_px4_firmwares_hovers_and_lands_them_disarmed(tmp_path):
     """The ground controller as it is, against the real PX4: pre-arm setpoint stream, OFFBOARD,

@@ -9,6 +9,7 @@ profiles are flown through the same sequence in tests/test_sitl.py and test_auto
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 
@@ -30,7 +31,7 @@ class FakeVehicle(threading.Thread):
         self.endpoint = UdpEndpoint(("127.0.0.1", 0), system_id, 1)
         self.system_id, self.autopilot, self.gcs = system_id, autopilot, gcs_address
         self.params = ({"GUID_OPTIONS": 1.0, "ATC_ANGLE_BOOST": 1.0, "GUID_TIMEOUT": 3.0}
-                       if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else {"COM_OF_LOSS_T": 1.0})
+                       if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA else {"COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0})
         self.behaviour = behaviour
         self.armed, self.mode, self.log = False, 0, []
         self.last_setpoint_s = -1e9
@@ -74,20 +75,36 @@ class FakeVehicle(threading.Thread):
         elif kind == "PARAM_REQUEST_READ":
             name = msg.param_id
             if name in self.params:
-                self._reply(mavlink.MAVLink_param_value_message(name.encode(), self.params[name], 9, len(self.params), 0))
+                self._reply(self._param_value(name))
             elif px4:
                 self._reply(mavlink.MAVLink_param_error_message(self.system_id, 1, name.encode(), -1,
                                                                 mavlink.MAV_PARAM_ERROR_DOES_NOT_EXIST))
         elif kind == "PARAM_SET":
             name = msg.param_id
-            self.log.append(f"set {name}={msg.param_value:g}")
+            value = msg.param_value
+            if px4 and isinstance(self.params.get(name), int):
+                # MavlinkParametersManager::handle_message: the type must be the parameter's, and an
+                # integer's bytes travel in the float field
+                if msg.param_type != mavlink.MAV_PARAM_TYPE_INT32:
+                    self.log.append(f"set {name}: type mismatch")
+                    return self._reply(mavlink.MAVLink_param_error_message(self.system_id, 1, name.encode(), -1, 7))
+                value = struct.unpack("<i", struct.pack("<f", value))[0]
+            self.log.append(f"set {name}={value:g}")
             if name in self.behaviour.get("refuse_params", ()):
                 return  # ArduPilot's answer to a parameter it will not set: none
             if name in self.params:
-                self.params[name] = msg.param_value
-                self._reply(mavlink.MAVLink_param_value_message(name.encode(), msg.param_value, 9, len(self.params), 0))
+                self.params[name] = value
+                self._reply(self._param_value(name))
         elif kind == "COMMAND_LONG":
             self._command(msg, px4)
+
+    def _param_value(self, name):
+        value = self.params[name]
+        if isinstance(value, int) and self.autopilot == mavlink.MAV_AUTOPILOT_PX4:  # PX4: an integer's bytes
+            as_float = struct.unpack("<f", struct.pack("<i", value))[0]
+            return mavlink.MAVLink_param_value_message(name.encode(), as_float, mavlink.MAV_PARAM_TYPE_INT32,
+                                                       len(self.params), 0)
+        return mavlink.MAVLink_param_value_message(name.encode(), float(value), 9, len(self.params), 0)
 
     def _command(self, msg, px4):
         c = msg.command
@@ -222,9 +239,19 @@ def test_px4_streams_before_offboard_and_arming_and_ignores_body_rates(fleet):
     assert v1.log[:first_mode].count("setpoint") >= 2 * PRESTREAM_S * 10  # >= 10 Hz for PRESTREAM_S before
     assert v1.mode == px4_custom_mode(PX4_OFFBOARD) and v1.armed
     assert v1.type_masks == {ALL_RATES}
-    assert not any(entry.startswith("set ") for entry in v1.log)  # no GUID_OPTIONS or boost on PX4
+    # no GUID_OPTIONS or boost on PX4; the offboard-loss action set to Hold, as an INT32
+    assert [entry for entry in v1.log if entry.startswith("set ")] == ["set COM_OBL_RC_ACT=5"]
+    assert v1.params["COM_OBL_RC_ACT"] == 5 and found[1].settings["COM_OBL_RC_ACT"] == 5
     assert time.monotonic() - started < PRESTREAM_S + 3
     links.keepalive = None
+
+
+def test_px4_offboard_loss_action_not_confirmed_is_fatal_and_nobody_arms(fleet):
+    links, (v1,) = fleet([(1, PX, {"refuse_params": ("COM_OBL_RC_ACT",)})])
+    with pytest.raises(VehicleError, match=r"vehicle 1: could not set COM_OBL_RC_ACT = 5 \(no PARAM_VALUE echo\); "
+                                           r"without it a vehicle that loses its setpoints flies its NAV_RCL_ACT"):
+        set_up(links, ["px4"], 50.0, arm_timeout_s=1.5)
+    assert not v1.armed and "mode" not in v1.log
 
 
 def test_px4_armed_without_a_prior_stream_is_refused_with_its_reason(fleet, monkeypatch):

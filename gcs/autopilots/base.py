@@ -55,9 +55,10 @@ class Autopilot:
     # -- shared steps --------------------------------------------------------------------------
 
     @staticmethod
-    def require_param(links: VehicleLinks, vid: int, name: str, value: float, why: str) -> None:
-        """Set ``name`` and see it echoed with that value; VehicleError (the set-up stops) otherwise."""
-        if not links.set_param(vid, name, value):
+    def require_param(links: VehicleLinks, vid: int, name: str, value: float, why: str, integer: bool = False) -> None:
+        """Set ``name`` (an INT32 parameter with ``integer``) and see it echoed with that value;
+        VehicleError (the set-up stops) otherwise."""
+        if not links.set_param(vid, name, value, integer=integer):
             got = links.vehicles[vid].params.get(name)
             error = links.vehicles[vid].param_errors.get(name)
             detail = (f"PARAM_ERROR {error}" if error is not None else

@@ -20,8 +20,15 @@
   feed-forward, through the attitude field alone. The gains are read from the vehicle.
 * The thrust is the collective, normalised: ``thrust_body[2] = -thrust``; PX4 applies its own
   THR_MDL_FAC motor curve.
-* COM_OF_LOSS_T (default 1 s) is read: after it, with no RC, PX4 leaves OFFBOARD for its
-  NAV_RCL_ACT (Return by default) and comes back to OFFBOARD once setpoints resume (measured).
+* The offboard-loss action is set to Hold, COM_OBL_RC_ACT 5, and verified. PX4 leaves OFFBOARD
+  COM_OF_LOSS_T (read; default 1 s) after the last setpoint (``OffboardChecks::checkAndReport``) for
+  that action; its default 0 (Position) becomes NAV_RCL_ACT's when there is no RC
+  (``Failsafe::checkModeFallback``), which is Return by default: a climb to RTL_RETURN_ALT and a
+  flight home, with the payload's other vehicles still holding it. Hold (``Loiter``) holds the
+  vehicle at its stopping point whether or not RC is there. The user's intention stays OFFBOARD,
+  so it comes back to OFFBOARD once setpoints resume (measured). NAV_DLL_ACT, the action on a lost
+  ground-station heartbeat, is read and reported: anything but 0 (disabled) would take the vehicle
+  out of OFFBOARD until a mode command.
 * There is no GUID_OPTIONS or angle boost to set: PX4 answers unknown names with PARAM_ERROR.
 * Arming refusals are TEMPORARILY_REJECTED; disarm in the air needs the force magic (``Commander::disarm``).
 """
@@ -38,6 +45,7 @@ from .base import Autopilot
 log = logging.getLogger("gcs")
 
 OFFBOARD_LOSS_DEFAULT_S = 1.0
+OFFBOARD_LOSS_HOLD = 5  # COM_OBL_RC_ACT: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm
 
 
 class PX4(Autopilot):
@@ -50,17 +58,24 @@ class PX4(Autopilot):
         if loss is None:
             log.warning("vehicle %d: COM_OF_LOSS_T not read; assuming PX4's default %g s", vid, OFFBOARD_LOSS_DEFAULT_S)
             loss = OFFBOARD_LOSS_DEFAULT_S
-        action = links.read_param(vid, "NAV_RCL_ACT")
+        self.require_param(links, vid, "COM_OBL_RC_ACT", OFFBOARD_LOSS_HOLD, integer=True,
+                           why="without it a vehicle that loses its setpoints flies its NAV_RCL_ACT (Return by default) "
+                               "with the payload on its link")
+        datalink = links.read_param(vid, "NAV_DLL_ACT")
+        if datalink:
+            log.warning("vehicle %d: NAV_DLL_ACT %d: a lost ground-station heartbeat would end OFFBOARD until a "
+                        "mode command", vid, int(datalink))
         self.setpoint_timeout_s = float(loss)
-        self.failsafe = (f"after {loss:g} s without setpoints: leaves OFFBOARD for its failsafe mode "
-                         f"(NAV_RCL_ACT {'?' if action is None else int(action)}: 2 = Return), back once they resume")
+        self.failsafe = (f"after {loss:g} s without setpoints: leaves OFFBOARD for Hold (COM_OBL_RC_ACT 5), holding "
+                         f"its position; back to OFFBOARD once they resume")
         gains = [links.read_param(vid, name) for name in ("MC_ROLL_P", "MC_PITCH_P", "MC_YAW_P")]
         if any(g is None or g <= 0.0 for g in gains):
             log.warning("vehicle %d: attitude gains MC_ROLL_P/MC_PITCH_P/MC_YAW_P not read (%s): no lead, its "
                         "attitude will follow 1/P s behind the commands", vid, gains)
         else:
             self.attitude_lead_s = tuple(1.0 / float(g) for g in gains)
-        self.settings = {"COM_OF_LOSS_T": float(loss), "NAV_RCL_ACT": action,
+        self.settings = {"COM_OF_LOSS_T": float(loss), "COM_OBL_RC_ACT": OFFBOARD_LOSS_HOLD,
+                         "NAV_DLL_ACT": None if datalink is None else int(datalink),
                          "attitude_lead_s": [round(x, 4) for x in self.attitude_lead_s]}
 
     def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
