@@ -597,11 +597,16 @@ class FlightLoop:
         before = {vid: self.links.vehicles[vid].clock.replies for vid in synced}
         self.links.request_timesync(synced)
         deadline = time.monotonic() + CLOCK_SYNC_WAIT_S
+        started = time.monotonic()
         while any(self.links.vehicles[vid].clock.replies == before[vid] for vid in synced):
             if time.monotonic() > deadline:
-                return
+                break
             if not self.links.service():
                 select.select([self.links], [], [], 0.0005)
+        # In the run's summary: whether the flight started on exact mappings (a firmware, held, cannot answer).
+        self.counts["flight_start_sync"] = dict(
+            answered=sum(self.links.vehicles[vid].clock.replies != before[vid] for vid in synced), asked=len(synced),
+            wait_ms=round((time.monotonic() - started) * 1e3, 2))
 
     def _expect_next_tick(self, state_ms: int, new_payload: bool) -> None:
         """The next tick's first input is due a period after this tick's first one arrived."""
