@@ -26,9 +26,14 @@ the firmware function they follow. The inner loop is :mod:`.px4_kernel`. In shor
   attitude controller replaces on its next cycle (so with ``type_mask`` 0 the commanded roll
   and pitch rates act until then, a few milliseconds at a time); thrust is ``-thrust`` along
   body z, not clamped. With the throttle-ignore bit the attitude setpoint keeps zero thrust.
-* Offboard loss (``Failsafe::checkModeFallback``): with no RC (NAV_RCL_ACT 2) the vehicle goes to
-  Return ("Failsafe activated"), and back to OFFBOARD by itself once setpoints come again.
-  Return is emulated as a level altitude hold (its navigation is not).
+* Offboard loss (:mod:`.px4_failsafe`, ``Failsafe::checkModeFallback``): COM_OF_LOSS_T after the
+  last setpoint, armed in OFFBOARD, the action COM_OBL_RC_ACT selects (0-2 replaced by NAV_RCL_ACT,
+  as there is never manual control here): Hold, Return, Land (flown by :mod:`.px4_navigator` and
+  :mod:`.px4_position_kernel`, Return approximated as that module says), Disarm ("Disarmed by
+  failsafe"), Terminate (motors off, nav_state TERMINATION for good), or none (NAV_RCL_ACT 0:
+  OFFBOARD with the last setpoint). "Failsafe activated"; HEARTBEAT reports the nav_state flown.
+  Once setpoints come again the vehicle is back in OFFBOARD by itself (the user's intention never
+  changed), except after Terminate. The defaults (0, 2) give Return.
 * Parameters (``MavlinkParametersManager``): PARAM_SET needs target_system = ours (not 0);
   an unknown name is answered with PARAM_ERROR (does not exist); a type other than INT32/REAL32
   is refused, and so is a type that differs from the parameter's; INT32 values travel
@@ -55,6 +60,8 @@ from protocol.mavlink_link import (
 )
 
 from . import px4_kernel as k
+from .px4_failsafe import TERMINATION, Action, nav_state, offboard_loss_action
+from .px4_navigator import DEFAULTS as NAVIGATOR_DEFAULTS, HOLD, LAND, RETURN, Navigator
 from .base import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, STREAMED, SYS_STATUS_ID,
     Autopilot, Fleet, Setpoint, param_name, param_value,
@@ -84,14 +91,20 @@ DEFAULTS = {
     "MC_RR_INT_LIM": 0.3, "MC_PR_INT_LIM": 0.3, "MC_YR_INT_LIM": 0.3, "MC_YAW_TQ_CUTOFF": 2.0,
     "THR_MDL_FAC": 0.0, "PWM_MAIN_MIN": 1000.0, "PWM_MAIN_MAX": 2000.0,
     "MPC_THR_HOVER": 0.5, "MPC_Z_VEL_P_ACC": 4.0, "MPC_Z_VEL_I_ACC": 2.0, "MPC_THR_MIN": 0.12, "MPC_THR_MAX": 1.0,
-    "MPC_LAND_SPEED": 0.7,
+    # mc_pos_control (multicopter_position_control_gain_params.c, ..._limits_params.c, ..._params.c) and
+    # mc_hover_thrust_estimator (hover_thrust_estimator_params.c) defaults
+    "MPC_XY_P": 0.95, "MPC_Z_P": 1.0, "MPC_XY_VEL_P_ACC": 1.8, "MPC_XY_VEL_I_ACC": 0.4, "MPC_XY_VEL_D_ACC": 0.2,
+    "MPC_Z_VEL_D_ACC": 0.0, "MPC_TILTMAX_AIR": 45.0, "MPC_THR_XY_MARG": 0.3, "MPC_VELD_LP": 5.0,
+    "HTE_HT_NOISE": 0.0036, "HTE_ACC_GATE": 3.0, "HTE_HT_ERR_INIT": 0.1, "HTE_VXY_THR": 10.0, "HTE_VZ_THR": 2.0,
+    "HTE_THR_RANGE": 0.2,
+    **NAVIGATOR_DEFAULTS,
     # read by the rules here
     "COM_OF_LOSS_T": 1.0, "COM_OBL_RC_ACT": 0, "NAV_RCL_ACT": 2, "COM_RC_IN_MODE": 1, "COM_DISARM_PRFLT": 10.0,
     "COM_DISARM_LAND": 2.0, "COM_SPOOLUP_TIME": 1.0, "MAV_SYS_ID": 1, "MAV_COMP_ID": 1, "MAV_TYPE": 2,
     "CA_ROTOR_COUNT": 4,
 }
 INTEGER_PARAMS = {"IMU_GYRO_RATEMAX", "IMU_INTEG_RATE", "COM_OBL_RC_ACT", "NAV_RCL_ACT", "COM_RC_IN_MODE",
-                  "MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "CA_ROTOR_COUNT"}
+                  "MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "CA_ROTOR_COUNT", "RTL_CONE_ANG"}
 # MAV_PARAM_ERROR values PX4 sends (common.xml); the pymavlink dialect here stops at READ_ONLY (5).
 PARAM_ERROR_TYPE_UNSUPPORTED, PARAM_ERROR_TYPE_MISMATCH = 6, 7
 PX4_KM = 0.05  # CA_ROTORi_KM default magnitude: the allocator's yaw per thrust (it normalises it away)
@@ -141,7 +154,10 @@ class PX4Vehicle(Autopilot):
                 raise ValueError(f"vehicle {system_id}: PX4 has no parameter {name!r} that this emulation knows")
             self.params[name] = float(value)
         self.main, self.sub = AUTO, AUTO_LOITER  # the user's intention (UserModeIntention)
-        self.failsafe = False  # in the offboard-loss fallback
+        self.failsafe_action = Action.NONE  # the offboard-loss mode fallback's action (FailsafeBase::_selected_action)
+        self.terminated = False  # flight termination: never clears (FailsafeBase::getSelectedAction)
+        self.navigator = Navigator(self.params)
+        self.home = np.zeros(3)  # the home position, set at arming (NED, m)
         self.offboard_signal_s = -math.inf  # the last offboard_control_mode
         self.attitude_offboard = False  # the last one asked for attitude (else body rates)
         self.last_gcs_heartbeat_s = -math.inf
@@ -174,9 +190,16 @@ class PX4Vehicle(Autopilot):
         return bool(self.memory["armed"])
 
     @property
+    def failsafe(self) -> bool:
+        """In a failsafe (``FailsafeBase::inFailsafe``: an action worse than Warn)."""
+        return self.terminated or self.failsafe_action > Action.WARN
+
+    @property
     def nav_state(self) -> tuple[int, int]:
-        """(main, sub) of the mode the vehicle flies: the user's, or Return in the offboard-loss failsafe."""
-        return (AUTO, AUTO_RTL) if self.failsafe else (self.main, self.sub)
+        """(main, sub) of the mode the vehicle flies: the user's, or the failsafe action's."""
+        if self.terminated:
+            return TERMINATION, 0
+        return nav_state(self.failsafe_action, (self.main, self.sub))
 
     @property
     def custom_mode(self) -> int:
@@ -194,16 +217,24 @@ class PX4Vehicle(Autopilot):
         return self.armed and self.in_offboard and self.taken_off
 
     def _publish_mode(self) -> None:
-        """Which controllers run (``vehicle_control_mode``)."""
+        """Which controllers run (``vehicle_control_mode``), and what the navigator flies."""
         m = self.memory
         main, sub = self.nav_state
+        kind = {AUTO_LOITER: HOLD, AUTO_LAND: LAND, AUTO_RTL: RETURN}.get(sub) if main == AUTO else None
+        if kind != self.navigator.kind:
+            if kind is None:
+                self.navigator.stop()
+            else:
+                self.navigator.start(kind, m, self.home)
         if main == OFFBOARD:
             m["mode"] = k.MODE_OFFBOARD
             m["attitude_enabled"] = 1 if self.attitude_offboard else 0
-        elif (main, sub) == (AUTO, AUTO_LAND):
-            m["mode"], m["attitude_enabled"] = k.MODE_LAND, 1
+        elif main == TERMINATION:
+            m["mode"], m["attitude_enabled"] = k.MODE_OFF, 0
+        elif kind is not None:
+            m["mode"], m["attitude_enabled"] = k.MODE_POSITION, 1
         else:
-            m["mode"], m["attitude_enabled"] = k.MODE_HOLD, 1
+            m["mode"], m["attitude_enabled"] = k.MODE_ALTITUDE, 1
 
     # -- timers ------------------------------------------------------------------------
 
@@ -213,19 +244,11 @@ class PX4Vehicle(Autopilot):
         m = self.memory
         if m["armed"] and not m["maybe_landed"]:
             self.taken_off = True  # Commander::landDetectorUpdate: "Takeoff detected"
+        self.navigator.update(dt, m)
         if now_s < self.next_check_s:
             return
         self.next_check_s = now_s + HEALTH_CHECK_PERIOD_S
-        # Failsafe::checkModeFallback, at the commander's 10 Hz
-        lost = not self.offboard_signal(now_s)
-        if self.main == OFFBOARD and m["armed"] and lost and not self.failsafe:
-            self.failsafe = True
-            self.timeouts += 1
-            self._publish_mode()
-            self._say(send, now_s, mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated\t")
-        elif self.failsafe and (not lost or self.main != OFFBOARD or not m["armed"]):
-            self.failsafe = False
-            self._publish_mode()
+        self._check_failsafe(now_s, send)
         # Commander::handleAutoDisarm
         if m["armed"]:
             if not self.taken_off:
@@ -237,6 +260,38 @@ class PX4Vehicle(Autopilot):
                     self._disarm(send, now_s, "Disarmed by landing\t")
             else:
                 self.landed_for_s = 0.0
+
+    def _check_failsafe(self, now_s: float, send) -> None:
+        """``FailsafeBase::update`` for the offboard-loss mode fallback, at the commander's 10 Hz.
+
+        The action is added while the condition holds and removed as soon as it clears
+        (WhenConditionClears); the user is told when the action gets worse (``notifyUser``);
+        Disarm and Terminate are carried out by ``Commander::updateFailsafe``."""
+        m = self.memory
+        if self.terminated:
+            return
+        wanted = Action.NONE
+        if self.main == OFFBOARD and m["armed"] and not self.offboard_signal(now_s):
+            wanted = offboard_loss_action(self.params["COM_OBL_RC_ACT"], self.params["NAV_RCL_ACT"],
+                                          manual_control_lost=self.manual_control_lost)
+        if wanted == self.failsafe_action:
+            return
+        if wanted > self.failsafe_action and wanted > Action.WARN:
+            if self.failsafe_action <= Action.WARN:
+                self.timeouts += 1
+            self._say(send, now_s, mavlink.MAV_SEVERITY_CRITICAL, "Failsafe activated\t")
+        self.failsafe_action = wanted
+        if wanted == Action.TERMINATE:
+            self.terminated = True
+        self._publish_mode()
+        if wanted == Action.DISARM:
+            self._disarm(send, now_s, "Disarmed by failsafe\t")
+
+    @property
+    def manual_control_lost(self) -> bool:
+        """``failsafe_flags.manual_control_signal_lost``: no RC and no MANUAL_CONTROL reach this emulation,
+        so it is lost whatever COM_RC_IN_MODE selects (see :mod:`.px4_failsafe`)."""
+        return True
 
     def _say(self, send, now_s: float, severity: int, text: str) -> None:
         if now_s - self.last_gcs_heartbeat_s <= STATUSTEXT_NEEDS_GCS_S:
@@ -383,7 +438,8 @@ class PX4Vehicle(Autopilot):
             text = "Switching to Offboard is currently not available\t" if sender_component == 190 else None
             return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, text
         self.main, self.sub = main, sub
-        self.failsafe = False
+        if not self.terminated:  # a mode switch takes over from the mode fallback (UserTakeoverAllowed::Always)
+            self.failsafe_action = Action.NONE
         self._publish_mode()
         return mavlink.MAV_RESULT_ACCEPTED, None
 
@@ -399,10 +455,11 @@ class PX4Vehicle(Autopilot):
             if m["armed"]:
                 return reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, msg))
             main, _ = self.nav_state
-            if (main == OFFBOARD and not self.offboard_signal(now_s)) or main in STICK_MODES:
+            if (main == OFFBOARD and not self.offboard_signal(now_s)) or main in STICK_MODES or self.terminated:
                 self._say(reply, now_s, mavlink.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health failures first\t")
                 return reply(self._ack(cmd, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, msg))
             m["armed"] = 1
+            self.home = np.array(m["position"])  # Commander: home set on arming
             self.armed_at_s = now_s
             self.taken_off = False
             self.landed_for_s = 0.0
@@ -418,7 +475,8 @@ class PX4Vehicle(Autopilot):
 
     def _disarm(self, send, now_s: float, text: str) -> None:
         self.memory["armed"] = 0
-        self.failsafe = False
+        if not self.terminated:  # getSelectedAction: no action while disarmed
+            self.failsafe_action = Action.NONE
         self._publish_mode()
         self._say(send, now_s, mavlink.MAV_SEVERITY_INFO, text)
 
@@ -450,10 +508,14 @@ class PX4Vehicle(Autopilot):
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         if main == OFFBOARD:
             base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED if self.attitude_offboard else 0
+        elif main == TERMINATION:
+            pass  # vehicle_control_mode: every flag off
         else:
             base |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
                      | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED)
-        if self.failsafe:
+        if main == TERMINATION:
+            status = mavlink.MAV_STATE_FLIGHT_TERMINATION
+        elif self.failsafe:
             status = mavlink.MAV_STATE_CRITICAL
         elif self.armed:
             status = mavlink.MAV_STATE_ACTIVE
@@ -496,13 +558,16 @@ class PX4Fleet(Fleet):
             p["effectiveness"][:, :frame.rotors] = effectiveness
             self.memory[row]["q_d"] = (1.0, 0.0, 0.0, 0.0)
             self.memory[row]["yaw_sp_move_rate"] = np.nan
+            self.memory[row]["pos_sp"] = self.memory[row]["vel_sp"] = (np.nan, np.nan, np.nan)
+            self.memory[row]["hover_thrust"] = self.memory[row]["hover_in_use"] = DEFAULTS["MPC_THR_HOVER"]
+            self.memory[row]["hte_acc_var"] = 5.0
         super().__init__([PX4Vehicle(i, int(system_ids[row]), clocks[row], telemetry_rate_hz, self, row, parameters[row])
                           for row, i in enumerate(indices)])
 
     def forces(self, state_arrays, vehicle_position, vehicle_velocity, dt, thrust, moment) -> None:
         rows = self.rows
-        k.step(self.params, self.memory, state_arrays[6][rows], state_arrays[7][rows], vehicle_velocity[rows], dt,
-               self.actuator)
+        k.step(self.params, self.memory, state_arrays[6][rows], state_arrays[7][rows], vehicle_position[rows],
+               vehicle_velocity[rows], dt, self.actuator)
         rotor_forces(self.frames, self.rotor_command, self.actuator, dt, self._thrust, self._moment)
         thrust[rows] = self._thrust
         moment[rows] = self._moment

@@ -19,9 +19,13 @@ function names the one it follows. Per vehicle, every physics step is a gyro sam
    measured on the real firmware, a 1 rad/s roll rate sent at 50 Hz with a level attitude
    holds the SIH quad 2.8 degrees off level (``bench.px4_offboard_quirks``).
 
-Outside OFFBOARD (and in the offboard-loss failsafe) the vehicle holds level at its heading
-with a vertical-velocity loop, which stands in for PX4's position and altitude modes (their
-navigation is not modelled). The estimate is the true state (no EKF2 lag or bias).
+In the modes that control position (Hold, Land, Return: ``MODE_POSITION``), every
+vehicle_local_position (10 ms) runs :mod:`.px4_position_kernel` (``mc_pos_control``) on the
+trajectory setpoint that :mod:`.px4_navigator` writes, and its attitude and thrust setpoint
+feed step 5. In the other modes that PX4 flies with stick input (Position, Altitude, Stabilized
+without sticks: ``MODE_ALTITUDE``) the vehicle holds level at its heading with a vertical-velocity
+loop, a stand-in whose navigation is not modelled. ``MODE_OFF`` (Terminate) cuts the motors.
+The estimate is the true state (no EKF2 lag or bias).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import numpy as np
 from numba import njit
 
 from ..motors import MAX_ROTORS
+from . import px4_position_kernel as pk
 from . import rotations as rot
 
 f8, i8 = np.float64, np.int64
@@ -43,14 +48,15 @@ PARAM_NAMES = (
     "MC_YAWRATE_P", "MC_YAWRATE_I", "MC_YAWRATE_D", "MC_YAWRATE_FF", "MC_YAWRATE_K",
     "MC_RR_INT_LIM", "MC_PR_INT_LIM", "MC_YR_INT_LIM", "MC_YAW_TQ_CUTOFF",
     "THR_MDL_FAC", "PWM_MAIN_MIN", "PWM_MAIN_MAX",
-    "MPC_THR_HOVER", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_THR_MIN", "MPC_THR_MAX", "MPC_LAND_SPEED",
-)
+    "MPC_THR_HOVER", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_THR_MIN", "MPC_THR_MAX",
+) + pk.PARAM_NAMES
 PARAMS = np.dtype([(name, f8) for name in PARAM_NAMES]
                   + [("mix", f8, (MAX_ROTORS, 6)), ("effectiveness", f8, (6, MAX_ROTORS)), ("motors", i8)],
                   align=True)
 
 # What the vehicle flies (written by .px4).
-MODE_OFF, MODE_OFFBOARD, MODE_HOLD, MODE_LAND = 0, 1, 2, 3
+MODE_OFF, MODE_OFFBOARD, MODE_ALTITUDE, MODE_POSITION = 0, 1, 2, 3
+LNDMC_Z_VEL_MAX = 0.25  # land_detector_params_mc.c, m/s
 MINIMUM_YAW_MARGIN = 0.15  # ControlAllocationSequentialDesaturation.hpp
 GRAVITY = 9.80665
 DEG = np.pi / 180.0
@@ -67,6 +73,13 @@ MEMORY = np.dtype([
     ("rate_setpoint", f8, 3), ("thrust", f8), ("integrator", f8, 3), ("yaw_torque", f8),
     ("sat_pos", i8, 3), ("sat_neg", i8, 3), ("torque", f8, 3),
     ("vz_integrator", f8), ("heading", f8), ("heading_set", i8),
+    # position control (.px4_position_kernel): the estimate, the trajectory setpoint (NaN = unset)
+    ("position", f8, 3), ("velocity", f8, 3), ("vel_prev", f8, 3), ("vel_dot", f8, 3), ("vel_dot_started", i8),
+    ("since_position", f8), ("pos_sp", f8, 3), ("vel_sp", f8, 3), ("vel_limits", f8, 3),
+    ("vel_int", f8, 3), ("acc_sp", f8, 3), ("hover_in_use", f8), ("position_active", i8),
+    # the hover thrust estimator (ZeroOrderHoverThrustEkf)
+    ("hover_thrust", f8), ("hte_var", f8), ("hte_acc_var", f8), ("hte_residual_lpf", f8), ("hte_ratio_lpf", f8),
+    ("hte_valid", i8),
     # land detector (MulticopterLandDetector, simplified)
     ("maybe_landed", i8), ("landed", i8), ("low_for_s", f8),
     ("actuator", f8, MAX_ROTORS),
@@ -263,10 +276,11 @@ def _hold(p, m, q, vel_down, dt, climb_up):
 
 
 @njit(cache=True)
-def step(params, memory, R, Om, velocity, dt, actuator):
+def step(params, memory, R, Om, position, velocity, dt, actuator):
     """Advance every vehicle's autopilot by one physics step (one gyro sample) of ``dt`` s.
 
-    params, memory : (k,) PARAMS and MEMORY; R (k, 3, 3), Om (k, 3) rad/s body, velocity (k, 3) NED:
+    params, memory : (k,) PARAMS and MEMORY; R (k, 3, 3), Om (k, 3) rad/s body, position (k, 3) m NED,
+    velocity (k, 3) m/s NED:
     the true state; actuator (k, MAX_ROTORS) receives each motor output in [0, 1] (PWM fraction).
     """
     q = np.empty(4)
@@ -308,11 +322,31 @@ def step(params, memory, R, Om, velocity, dt, actuator):
         m.since_publish = 0.0
         rot.from_rotation(R[i], q)
         vel_down = velocity[i, 2]
-        if m.mode == MODE_HOLD:
+        m.since_position += rate_dt
+        if m.since_position >= pk.POSITION_PERIOD_S - 1e-9:  # a vehicle_local_position
+            position_dt = m.since_position
+            m.since_position = 0.0
+            pk.estimate(p, m, position[i], velocity[i], position_dt)
+            if not m.armed:  # the hover thrust estimator starts again on every flight
+                pk.hover_thrust_reset(p, m)
+            elif not m.landed:
+                pk.hover_thrust_update(p, m, q, position_dt)
+            if m.mode == MODE_POSITION:
+                if not m.heading_set:
+                    m.heading = rot.yaw(q)
+                    m.heading_set = 1
+                if not m.position_active:
+                    pk.reset(p, m)
+                    m.position_active = 1
+                pk.position_control(p, m, position_dt)
+                if m.landed:  # MulticopterPositionControl: not flying -> no thrust, no integral windup
+                    pk.reset(p, m)
+                    m.thrust_sp = 0.0
+        if m.mode != MODE_POSITION:
+            m.position_active = 0
+        if m.mode == MODE_ALTITUDE:
             _hold(p, m, q, vel_down, rate_dt, 0.0)
-        elif m.mode == MODE_LAND:
-            _hold(p, m, q, vel_down, rate_dt, -p.MPC_LAND_SPEED)
-        else:
+        elif m.mode != MODE_POSITION:
             m.heading_set = 0
             m.vz_integrator = 0.0
         if m.rates_fresh:  # a vehicle_rates_setpoint from MAVLink: taken until the attitude loop's next one
@@ -322,16 +356,25 @@ def step(params, memory, R, Om, velocity, dt, actuator):
                     m.rate_setpoint[a] = m.gyro[a]
             m.thrust = m.rates_thrust
             m.rates_fresh = 0
-        # MulticopterLandDetector (OFFBOARD attitude: no climb-rate control): maybe landed on minimal thrust
+        # MulticopterLandDetector::_get_maybe_landed_state: minimal thrust, no rotation, no vertical movement.
+        # Without climb-rate control (OFFBOARD attitude) minimal is MPC_MANTHR_MIN + 0.01; with it, 10 % of
+        # the range from MPC_THR_MIN to the hover thrust, and only after a commanded descent
+        # (_get_ground_contact_state: _in_descend, a velocity setpoint down of at least 1.1 LNDMC_Z_VEL_MAX).
         rotating = np.sqrt(m.gyro[0] ** 2 + m.gyro[1] ** 2) > 20.0 * DEG
-        low = (not m.armed) or (m.thrust <= 0.09 and not rotating and abs(vel_down) < 0.25)
+        if m.mode == MODE_POSITION:
+            minimal = p.MPC_THR_MIN + (m.hover_in_use - p.MPC_THR_MIN) * 0.1
+            descending = m.vel_sp[2] >= 1.1 * LNDMC_Z_VEL_MAX or m.maybe_landed
+        else:
+            minimal, descending = 0.09, m.mode != MODE_ALTITUDE
+        low = (not m.armed) or (m.thrust <= minimal and descending and not rotating and abs(vel_down) < LNDMC_Z_VEL_MAX)
         m.low_for_s = m.low_for_s + rate_dt if low else 0.0
         m.maybe_landed = 1 if (not m.armed or m.low_for_s >= 1.0 / 3.0) else 0
         m.landed = 1 if (not m.armed or m.low_for_s >= 2.0 / 3.0) else 0
-        if not m.armed:
+        if not m.armed or m.mode == MODE_OFF:  # disarmed, or terminated (actuator_armed.termination)
             for a in range(3):
                 m.integrator[a] = 0.0
             m.yaw_torque = 0.0
+            m.thrust = 0.0
             for j in range(p.motors):
                 m.actuator[j] = 0.0
             continue
