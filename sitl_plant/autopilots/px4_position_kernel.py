@@ -140,11 +140,11 @@ def _constrain_xy(v0x, v0y, v1x, v1y, limit):
     n1 = np.sqrt(v1x * v1x + v1y * v1y)
     if n0 < 0.001:
         return v1x / n1 * limit, v1y / n1 * limit
-    # |v0 + s u1| = limit, s >= 0
+    # |v0 + s u1| = limit, s >= 0: s = -m + sqrt(m^2 - c)
     ux, uy = v1x / n1, v1y / n1
-    b = -2.0 * (ux * v0x + uy * v0y)
+    m = ux * v0x + uy * v0y
     c = n0 * n0 - limit * limit
-    s = (-b + np.sqrt(b * b - 4.0 * c)) / 2.0
+    s = -m + np.sqrt(m * m - c)
     return v0x + s * ux, v0y + s * uy
 
 
