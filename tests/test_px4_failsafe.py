@@ -11,11 +11,14 @@ import math
 
 import numpy as np
 import pytest
+from numba import njit
 
 from bench.firmware_steps import quaternion_from_euler
 from bench.profile_steps import PX4_SIH_QUAD, FreeFlight
+from protocol.geometry import quaternion_to_rotation
 from protocol.mavlink_link import mavlink
 from sitl_plant.autopilots import px4_kernel as k
+from sitl_plant.autopilots import px4_position_kernel as pk
 from sitl_plant.autopilots.px4 import custom_mode
 from sitl_plant.autopilots.px4_failsafe import Action, offboard_loss_action
 from sitl_plant.autopilots.px4_navigator import DEFAULTS as NAV, braking_distance, land_speed, return_altitude
@@ -266,3 +269,84 @@ def test_land_speed_and_return_altitude_follow_px4():
     assert return_altitude(at(10.0, 3.0), home, NAV) == 20.0  # at RTL_MIN_DIST: the cone, at least 2 NAV_ACC_RAD
     assert return_altitude(at(50.0, 3.0), home, NAV) == 60.0  # RTL_RETURN_ALT
     assert return_altitude(at(50.0, 70.0), home, NAV) == 70.0
+
+
+# -- the position controller against PX4's own unit tests (PositionControlTest.cpp, ControlMathTest.cpp) --
+
+@njit(cache=True)
+def _position_control(params, memory, dt):
+    pk.position_control(params[0], memory[0], dt)
+
+
+def _basic_controller():
+    """PositionControlBasicTest's set-up: gains 1 / 20 / 20 / 20, limits 1 m/s, thrust 0.1 to 0.9, margin 0.3,
+    tilt 1 rad, hover 0.5; the vehicle at rest at the origin, heading north."""
+    params, memory = np.zeros(1, k.PARAMS), np.zeros(1, k.MEMORY)
+    p, m = params[0], memory[0]
+    p["MPC_XY_P"] = p["MPC_Z_P"] = 1.0
+    for name in ("MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC", "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC",
+                 "MPC_Z_VEL_D_ACC"):
+        p[name] = 20.0
+    p["MPC_THR_MIN"], p["MPC_THR_MAX"], p["MPC_THR_XY_MARG"] = 0.1, 0.9, 0.3
+    p["MPC_TILTMAX_AIR"] = math.degrees(1.0)
+    m["vel_limits"] = (1.0, 1.0, 1.0)
+    m["hover_thrust"] = m["hover_in_use"] = 0.5
+    m["pos_sp"] = m["vel_sp"] = (np.nan, np.nan, np.nan)
+    return params, memory
+
+
+def _body_z(memory) -> np.ndarray:
+    return quaternion_to_rotation(np.array(memory[0]["q_d"]))[:, 2]
+
+
+def test_max_thrust_limit_keeps_the_horizontal_margin():
+    """PositionControlBasicTest.PositionControlMaxThrustLimit."""
+    params, memory = _basic_controller()
+    memory[0]["pos_sp"] = (10.0, 10.0, -10.0)
+    _position_control(params, memory, 0.1)
+    thrust = -_body_z(memory) * memory[0]["thrust_sp"]
+    assert memory[0]["thrust_sp"] == pytest.approx(0.9)
+    assert thrust == pytest.approx([0.3 / math.sqrt(2.0), 0.3 / math.sqrt(2.0), -math.sqrt(0.81 - 0.09)])
+
+
+def test_min_thrust_limit_and_the_tilt_limit():
+    """PositionControlBasicTest.PositionControlMinThrustLimit: thrust 0.1, pitched down by the 1 rad limit."""
+    params, memory = _basic_controller()
+    memory[0]["pos_sp"] = (10.0, 0.0, 10.0)
+    _position_control(params, memory, 0.1)
+    assert memory[0]["thrust_sp"] == pytest.approx(0.1)
+    body_z = _body_z(memory)
+    assert math.acos(body_z[2]) == pytest.approx(1.0) and body_z[1] == pytest.approx(0.0, abs=1e-9)
+    assert body_z[0] < 0.0  # thrust forward, north
+
+
+def test_a_new_hover_thrust_does_not_move_the_thrust():
+    """PositionControlBasicTest.UpdateHoverThrust: the integral absorbs the change."""
+    params, memory = _basic_controller()
+    memory[0]["hover_thrust"] = memory[0]["hover_in_use"] = 0.6
+    memory[0]["hte_valid"] = 1
+    memory[0]["vel_sp"] = (0.0, 0.0, 0.0)
+    _position_control(params, memory, 0.1)
+    assert memory[0]["thrust_sp"] == pytest.approx(0.6)
+    memory[0]["hover_thrust"] = 0.7
+    _position_control(params, memory, 0.1)
+    assert memory[0]["thrust_sp"] == pytest.approx(0.6)
+
+
+@pytest.mark.parametrize("v0, v1, expected", [
+    ((5.0, 0.0), (0.0, -5.0), (5.0, 0.0)),  # v0 already at the limit
+    ((0.0, 0.0), (0.0, -5.0), (0.0, -5.0)),  # v0 zero: v1 limited
+    ((0.5, 0.5), (0.5, -0.5), (1.0, 0.0)),  # within the limit: the sum
+    ((4.0, 0.0), (0.0, -4.0), (4.0, -3.0)),  # perpendicular: v0 kept, v1 shortened
+    ((3.0, 0.0), (4.0, 3.0), (None, None)),  # general case: on the circle, along v1 from v0
+])
+def test_constrain_xy_priorities(v0, v1, expected):
+    """ControlMathTest.ConstrainXYPriorities (limit 5), and one case against |v0 + s u1| = 5 solved here."""
+    x, y = pk._constrain_xy(*v0, *v1, 5.0)
+    if expected[0] is None:
+        assert math.hypot(x, y) == pytest.approx(5.0)
+        u = np.array(v1) / np.hypot(*v1)
+        s = np.dot([x - v0[0], y - v0[1]], u)
+        assert s > 0.0 and np.allclose([x, y], np.array(v0) + s * u)
+    else:
+        assert (x, y) == pytest.approx(expected)
