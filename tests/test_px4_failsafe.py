@@ -26,7 +26,7 @@ from sitl_plant.autopilots.px4_navigator import DEFAULTS as NAV, braking_distanc
 from .test_px4_profile import ARM, SET_MODE, _command, _in_offboard, _target
 
 OFFBOARD, HOLD, RETURN, LAND = custom_mode(6), custom_mode(4, 3), custom_mode(4, 5), custom_mode(4, 6)
-POSCTL, ALTCTL, STABILIZED, TERMINATION = custom_mode(3), custom_mode(2), custom_mode(7), custom_mode(10)
+TERMINATION = custom_mode(10)
 LOSS_S = 1.3  # COM_OF_LOSS_T (1 s) and the commander's 10 Hz check, with room
 
 
