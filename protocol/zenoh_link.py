@@ -82,12 +82,18 @@ class Keys:
     links: str
     alive: str      # liveliness: the plant is ready (kernels compiled, sockets bound) and publishing
     starting: str   # liveliness: the plant is up but not ready yet (compiling its kernels on first use)
+    gcs_active: str  # liveliness, below it ``<vehicle id>/<Zenoh id>``: a ground controller flies that vehicle
+
+    def active(self, vehicle_id: int, zid: str = "*") -> str:
+        """The token key of ground controller ``zid`` flying ``vehicle_id`` (``*``: any)."""
+        return f"{self.gcs_active}/{vehicle_id}/{zid}"
 
 
 def keys(prefix: str = DEFAULT_PREFIX) -> Keys:
-    """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, and the liveliness
-    tokens ``<prefix>/alive`` (ready) and ``<prefix>/starting`` (up, not ready yet)."""
-    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive", f"{prefix}/starting")
+    """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, the liveliness
+    tokens ``<prefix>/alive`` (ready) and ``<prefix>/starting`` (up, not ready yet), and the ground
+    controllers' claims ``<prefix>/gcs/active/<vehicle id>/<Zenoh id>``."""
+    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive", f"{prefix}/starting", f"{prefix}/gcs/active")
 
 
 def encode_payload(h: Header, x0, v0, R0, Omega0) -> bytes:
@@ -157,23 +163,83 @@ def decode_links(data: bytes, expected_links: int | None = None) -> LinkSample:
 CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 500, "period_increase_factor": 2}
 
 
-def session_config(listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | Path | None = None):
-    """A Zenoh config: a JSON5 file if given, else peer mode without multicast scouting.
+MODES = ("peer", "client")
 
-    The plant listens (default ``tcp/127.0.0.1:7447``) and the ground controller
-    connects, so no router is needed; a connect endpoint not yet there is retried
-    every 50 ms to 0.5 s (``CONNECT_RETRY``).
+# A client whose router is not there yet: zenoh.open() would fail at once (client connect/timeout_ms
+# defaults to 0) and a plant started a moment before its router would exit. Waiting this long, with
+# the retry above, lets plant, router and ground controller be started in any order.
+CLIENT_CONNECT_TIMEOUT_MS = 10_000
+
+
+class RouterUnreachable(ConnectionError):
+    """Client mode and no Zenoh router answered at the endpoints given."""
+
+
+def session_config(listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | Path | None = None,
+                   mode: str = "peer"):
+    """A Zenoh config: a JSON5 file if given, else ``mode`` without multicast scouting.
+
+    Peer mode (the default): the plant listens (default ``tcp/127.0.0.1:7447``) and the ground
+    controller connects, so no router is needed. Client mode: both connect to a Zenoh router
+    (``zenohd`` or ``gcs router``), the only thing that listens; it is what several hosts need
+    (README "Deployment"). A connect endpoint not yet there, or lost (a router restarted), is
+    retried every 50 ms to 0.5 s (``CONNECT_RETRY``); a client waits up to
+    ``CLIENT_CONNECT_TIMEOUT_MS`` for its router when opened.
     """
     import zenoh
 
     if config_file is not None:
         return zenoh.Config.from_file(str(config_file))
-    doc: dict = {"mode": "peer", "scouting": {"multicast": {"enabled": False}}}
+    if mode not in MODES:
+        raise ValueError(f"Zenoh mode {mode!r}: one of {MODES}")
+    if mode == "client" and not connect:
+        raise ValueError("Zenoh client mode needs the router's endpoint to connect to (--zenoh-connect)")
+    doc: dict = {"mode": mode, "scouting": {"multicast": {"enabled": False}}}
     if listen:
         doc["listen"] = {"endpoints": list(listen)}
     if connect:
         doc["connect"] = {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)}
+        if mode == "client":
+            doc["connect"]["timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
     return zenoh.Config.from_json5(json.dumps(doc))
+
+
+def open_session(config, where: str = ""):
+    """``zenoh.open(config)``, with a client's failure to reach its router said as such."""
+    import zenoh
+
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        if "connect" in str(exc).lower():
+            raise RouterUnreachable(f"no Zenoh router answered at {where or 'the configured endpoints'} "
+                                    f"within {CLIENT_CONNECT_TIMEOUT_MS / 1e3:g} s ({exc}): is it running "
+                                    "(zenohd, or gcs router) and reachable from this host?") from exc
+        raise
+
+
+def router_config(listen: list[str], config_file: str | Path | None = None):
+    """A Zenoh router's config: a JSON5 file if given, else router mode listening on ``listen``,
+    no multicast scouting, the admin space on (so the ports it got can be read back)."""
+    import zenoh
+
+    if config_file is not None:
+        config = zenoh.Config.from_file(str(config_file))
+        config.insert_json5("mode", '"router"')
+    else:
+        doc = {"mode": "router", "scouting": {"multicast": {"enabled": False}}, "listen": {"endpoints": list(listen)}}
+        config = zenoh.Config.from_json5(json.dumps(doc))
+    config.insert_json5("adminspace", json.dumps({"enabled": True, "permissions": {"read": True, "write": False}}))
+    return config
+
+
+def router_locators(session) -> list[str]:
+    """The locators a router session listens on (ports chosen by the system filled in), from its admin space."""
+    zid = str(session.info.zid())
+    for reply in session.get(f"@/{zid}/router", timeout=2.0):
+        if reply.ok is not None:
+            return list(json.loads(bytes(reply.ok.payload)).get("locators", []))
+    return []
 
 
 class PlantPresence:

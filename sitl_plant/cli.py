@@ -42,8 +42,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep", action="store_true", help="advance one control period per set of setpoints")
     p.add_argument("--lockstep-timeout", type=float, default=0.5, help="s to wait for setpoints in lockstep")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor without --lockstep (default 1)")
-    p.add_argument("--zenoh-listen", action="append", default=None, help=f"Zenoh endpoint to listen on (default {zenoh_link.DEFAULT_ENDPOINT})")
-    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    p.add_argument("--vehicle-host", default="127.0.0.1",
+                   help="address the vehicles' UDP sockets bind (default %(default)s; 0.0.0.0 or this host's address "
+                        "for a ground controller on another host: README Deployment)")
+    p.add_argument("--zenoh-mode", default="peer", choices=zenoh_link.MODES,
+                   help="peer (default: listen, the ground controller connects) or client (connect to a Zenoh "
+                        "router given by --zenoh-connect: README Deployment)")
+    p.add_argument("--zenoh-listen", action="append", default=None,
+                   help=f"Zenoh endpoint to listen on (default {zenoh_link.DEFAULT_ENDPOINT} in peer mode, none in client mode)")
+    p.add_argument("--zenoh-connect", action="append", default=[], help="Zenoh endpoint to connect to (the router's, in client mode)")
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file (replaces the defaults)")
     p.add_argument("--zenoh-prefix", default=zenoh_link.DEFAULT_PREFIX, help="key prefix (default %(default)s)")
     p.add_argument("--impair", default=None,
@@ -109,8 +116,10 @@ def main(argv=None) -> int:
         gcs_address=args.gcs,
         vehicle_ports=ports,
         zenoh_listen=tuple(args.zenoh_listen) if args.zenoh_listen is not None else
-        (() if (args.zenoh_connect or args.zenoh_config) else (zenoh_link.DEFAULT_ENDPOINT,)),
+        (() if (args.zenoh_connect or args.zenoh_config or args.zenoh_mode == "client") else (zenoh_link.DEFAULT_ENDPOINT,)),
         zenoh_connect=tuple(args.zenoh_connect),
+        zenoh_mode=args.zenoh_mode,
+        bind_host=args.vehicle_host,
         zenoh_config_file=args.zenoh_config,
         zenoh_prefix=args.zenoh_prefix,
         lockstep=args.lockstep,
@@ -135,6 +144,9 @@ def main(argv=None) -> int:
     except ValueError as exc:
         print(f"sitl-plant: --impair {exc}", file=sys.stderr)
         return 2
+    if args.zenoh_mode == "client" and not (args.zenoh_connect or args.zenoh_config):
+        print("sitl-plant: --zenoh-mode client: give the router's endpoint (--zenoh-connect tcp/HOST:7447)", file=sys.stderr)
+        return 2
     if not 1 <= args.gcs_sysid <= 255:
         print(f"sitl-plant: --gcs-sysid {args.gcs_sysid}: a MAVLink system id is 1-255", file=sys.stderr)
         return 2
@@ -144,6 +156,9 @@ def main(argv=None) -> int:
     except (PortInUseError, FirmwareFailed, SigningKeyError) as exc:
         print(f"sitl-plant: {exc}", file=sys.stderr)
         return 2
+    except zenoh_link.RouterUnreachable as exc:
+        print(f"sitl-plant: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -83,6 +83,7 @@ class PlantConfig:
     zenoh_connect: tuple = ()
     zenoh_config_file: str | None = None
     zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
+    zenoh_mode: str = "peer"                         # or "client": through a Zenoh router (README Deployment)
     lockstep: bool = False
     lockstep_timeout_s: float = 0.5
     speed: float = 1.0                               # real-time mode: simulated seconds per wall second
@@ -229,7 +230,9 @@ class PlantServer:
 
         cfg = self.config
         keys = zenoh_link.keys(cfg.zenoh_prefix)
-        session = zenoh.open(zenoh_link.session_config(list(cfg.zenoh_listen), list(cfg.zenoh_connect), cfg.zenoh_config_file))
+        session = zenoh_link.open_session(zenoh_link.session_config(list(cfg.zenoh_listen), list(cfg.zenoh_connect),
+                                                                   cfg.zenoh_config_file, cfg.zenoh_mode),
+                                          ", ".join(cfg.zenoh_connect))
         try:
             # Up but not ready: on a cold numba cache the kernels take tens of seconds to compile, and
             # a ground controller waiting for us can tell that from "no plant there" by this token.
