@@ -39,7 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     _common(fly_p)
     fly_p.add_argument("--trajectory", default="figure8", choices=["figure8", "hover"])
     fly_p.add_argument("--bind", default="127.0.0.1:14550", help="local UDP address for the vehicles (default %(default)s)")
-    fly_p.add_argument("--zenoh-connect", action="append", default=None, help="Zenoh endpoint of the plant (default tcp/127.0.0.1:7447)")
+    fly_p.add_argument("--zenoh-connect", action="append", default=None,
+                       help="Zenoh endpoint of the plant, or of the router in client mode (default tcp/127.0.0.1:7447)")
+    fly_p.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"],
+                       help="peer (default: connect to the plant) or client (through a Zenoh router: README Deployment)")
     fly_p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
     fly_p.add_argument("--zenoh-prefix", default="payload_sitl")
     fly_p.add_argument("--control-rate", type=float, default=200.0, help="Hz (default 200)")
@@ -72,6 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
                        help="send the vehicles the key (SETUP_SIGNING) before set-up; only over a link nobody else can read")
     fly_p.add_argument("--land-wait", type=float, default=10.0, metavar="S",
                        help="longest hold over the stand for the payload to settle before disarming (default 10)")
+
+    router = sub.add_parser("router", help="run a Zenoh router for plant and ground controllers in client mode "
+                                           "(README Deployment), until Ctrl-C or SIGTERM")
+    router.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                        help="where to listen, e.g. tcp/0.0.0.0:7447 (the default; port 0: any free port), repeatable")
+    router.add_argument("--config", default=None, metavar="FILE",
+                        help="a zenohd JSON5 config (docs/zenoh/router.json5) instead; its mode is forced to router")
 
     keygen = sub.add_parser("keygen", help="write a new MAVLink 2 signing key to a file only you can read")
     keygen.add_argument("file", help="where to write it (refuses to overwrite)")
@@ -128,12 +138,14 @@ def main(argv=None) -> int:
     import logging
 
     args = build_parser().parse_args(argv)
-    if args.command in ("fly", "demo", "sweep"):
+    if args.command in ("fly", "demo", "sweep", "router"):
         take_sigint()
     logging.basicConfig(level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
                         format="gcs: %(message)s")
     if args.command == "keygen":
         return _keygen(args.file)
+    if args.command == "router":
+        return _router(args)
     try:
         system = load_system(args.system if args.command != "system" else args.name)
     except (ValueError, FileNotFoundError) as exc:
@@ -142,8 +154,10 @@ def main(argv=None) -> int:
     if args.command == "system":
         print(describe_system(system))
         return 0
+    from .claim import VehiclesTaken
     from .loop import ConnectionTimeout
     from protocol.mavlink_link import PortInUseError
+    from protocol.zenoh_link import RouterUnreachable
     from protocol.mavlink_signing import SigningKeyError
 
     from .vehicles import VehicleError
@@ -154,7 +168,7 @@ def main(argv=None) -> int:
         if args.command == "sweep":
             return _sweep(args)
         return _demo(args, system)
-    except (ConnectionTimeout, VehicleError, PortInUseError) as exc:
+    except (ConnectionTimeout, VehicleError, PortInUseError, RouterUnreachable, VehiclesTaken) as exc:
         print(f"gcs: {exc}", file=sys.stderr)
         return 1
     except SigningKeyError as exc:
@@ -170,6 +184,13 @@ def take_sigint() -> None:
 
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _router(args) -> int:
+    from .router import RouterConfig, run_router
+
+    return run_router(RouterConfig(listen=tuple(args.listen or RouterConfig.listen), config_file=args.config),
+                      announce=lambda text: print(text, flush=True))
 
 
 def _keygen(path: str) -> int:
@@ -196,7 +217,8 @@ def _fly(args, system) -> int:
     result = fly(FlyConfig(
         system=system, trajectory=args.trajectory, duration_s=args.duration, control_rate_hz=args.control_rate,
         bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
-        zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, connect_timeout_s=args.connect_timeout,
+        zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, zenoh_mode=args.zenoh_mode,
+        connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
         arm_timeout_s=args.arm_timeout, estimate_wait_s=args.estimate_wait,

@@ -36,6 +36,7 @@ from protocol.mavlink_signing import KEY_ENV, Signing, SigningKeyError, load_key
 from protocol.state import SystemState
 from protocol.system import System, allocation_rank, normalized_from_thrust
 
+from .claim import VehicleClaim
 from .clocks import ReferenceClock
 from .control import ControlError, Controller
 from .metrics import FlightLog, tracking_errors
@@ -110,6 +111,7 @@ class FlyConfig:
     zenoh_listen: tuple = ()
     zenoh_config_file: str | None = None
     zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
+    zenoh_mode: str = "peer"       # or "client": through a Zenoh router at zenoh_connect (README Deployment)
     connect_timeout_s: float = 15.0  # for the vehicles and the plant's samples, counted from the plant's readiness
     lockstep: bool = False         # the plant holds its clock while it waits for our setpoints (sitl-plant --lockstep)
     startup_timeout_s: float = 300.0  # longest wait for a plant that says it is starting (see _wait_for_everything)
@@ -194,10 +196,12 @@ class GroundStation:
         self.config = config
         s = config.system
         self.tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
-        self.session = zenoh.open(zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect),
-                                                            config.zenoh_config_file))
+        self.session = zenoh_link.open_session(
+            zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect), config.zenoh_config_file,
+                                      config.zenoh_mode), ", ".join(config.zenoh_connect))
         try:
             self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
+            self.claim = VehicleClaim(self.session, config.zenoh_prefix, s.vehicle_ids)
             self.links = VehicleLinks([int(v) for v in s.vehicle_ids], config.bind, self.tlog,
                                       ReferenceClock(self.inputs, config.lockstep), connections=s.connections,
                                       signing=flight_signing(config))
@@ -218,7 +222,7 @@ class GroundStation:
         # Compiled (or loaded from numba's cache) before any vehicle is armed: on a cold cache this
         # takes tens of seconds, which armed vehicles would spend waiting for setpoints.
         ctrl = Controller(self.config.system, feedforward=self.config.feedforward)
-        _wait_for_everything(self.config, self.links, self.inputs, plant_gone)
+        _wait_for_everything(self.config, self.links, self.inputs, plant_gone, self.claim)
         if self.config.give_signing_key:
             give_signing_key(self.links, list(self.links.vehicles))
         found = set_up(self.links, self.config.system.autopilots, self.config.control_rate_hz, self.config.arm_timeout_s,
@@ -226,6 +230,7 @@ class GroundStation:
         return FlightLoop(self.config, self.links, self.inputs, ctrl, found).run()
 
     def close(self) -> None:
+        self.claim.release()
         self.inputs.close()
         self.session.close()
         self.links.close()
@@ -260,8 +265,12 @@ def fly(config: FlyConfig) -> FlightResult:
         return station.fly()
 
 
-def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_gone=None) -> None:
+def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_gone=None, claim=None) -> None:
     """Until every vehicle's HEARTBEAT and attitude and the payload and link samples are in.
+
+    ``claim`` (:class:`gcs.claim.VehicleClaim`) is taken as soon as Zenoh reaches the plant, before
+    any vehicle is waited for: a second ground controller refuses at once (VehiclesTaken), and one
+    that does not hear the vehicles (they send to the first one's address) refuses all the same.
 
     The connect timeout counts from when the plant is ready, not from our start: while the
     plant says it is starting (its ``starting`` liveliness token: it compiles its kernels on
@@ -281,6 +290,8 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
         inputs.poll()
         links.reference.observe()
         payload, link_sample = inputs.latest()
+        if claim is not None and not claim.taken and (presence.ready or presence.starting or payload is not None):
+            claim.take()
         missing = []
         if no_hb := links.missing_heartbeats():
             others = (f" (heard system id(s) {sorted(links.unknown_systems)}, not in the system description: "
@@ -304,6 +315,8 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
                 next_sync = time.monotonic() + TIMESYNC_WAIT_PERIOD_S
                 links.request_timesync(list(links.vehicles))
             unsynced = links.unsynced()
+            if claim is not None and not claim.taken:
+                claim.take()
             if not unsynced:
                 return
             sync_deadline = sync_deadline or time.monotonic() + TIMESYNC_WAIT_S
@@ -364,7 +377,8 @@ class FlightLoop:
         self.last_payload_seq = -1
         self.last_cycle_ms = -1
         self.counts = dict(missed=0, saturated=0, slack=0, control_errors=0, cycles=0, fallback_cycles=0,
-                           dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0, forced_disarms=0)
+                           dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0, forced_disarms=0,
+                           zenoh_presence_losses=0)
         self.compute, self.input_wait, self.timeline = [], [], []
         self.ahead = None  # (reference time, reference, feed-forward, trajectory) prepared for the next tick
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
@@ -375,6 +389,7 @@ class FlightLoop:
         self.back_reported: set[int] = set()
         self.waiting_over_stand = False
         self.last_phase = None
+        self.plant_present = inputs.presence.ready  # the plant's liveliness token seen (Zenoh reaches it: router, network, plant)
 
     # -- inputs ----------------------------------------------------------------------
 
@@ -571,10 +586,25 @@ class FlightLoop:
             held = self.config.lockstep and new_payload and phase == zenoh_link.PHASE_FLYING
             now = reference_now(times, self.vehicle_names, CLOCK_TOLERANCE_MS / 1e3, held)
             ages = self.health.update(times, t, now=now)
+            self._watch_presence(t)
             self._check_lost(t, ages)
             if self._end_sequence(t):
                 continue
             self._cycle(t, state_ms, payload, link_sample, ages, phase)
+
+    def _watch_presence(self, t: float) -> None:
+        """Flag the plant's liveliness token going and coming back: Zenoh lost the path to the plant
+        (a router restarted, a network cut, the plant's session closed), which stale samples alone
+        cannot tell from a slow plant. The samples' own staleness drives what is flown."""
+        present = self.inputs.presence.ready
+        if present == self.plant_present:
+            return
+        self.plant_present = present
+        if present:
+            self._say(t, "Zenoh: plant present again (liveliness token back)")
+        else:
+            self.counts["zenoh_presence_losses"] += 1
+            self._say(t, "Zenoh: plant's liveliness token gone (router, network or plant down?)")
 
     def _measure_clock_leads(self, tick_ms: int) -> None:
         """A lockstep tick the plant holds: how far each vehicle's clock mapping runs past it
