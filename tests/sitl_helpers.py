@@ -74,9 +74,7 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3):
     endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
     stats = tmp_path / "plant_stats.json"
     log = tmp_path / "plant.log"
-    cmd = [sys.executable, "-m", "sitl_plant.cli", "--gcs", f"127.0.0.1:{gcs_port}",
-           "--vehicle-ports", ",".join(["0"] * n), "--zenoh-listen", endpoint,
-           "--stats-file", str(stats), "-v", *args]
+    cmd = plant_command(f"127.0.0.1:{gcs_port}", stats, "--zenoh-listen", endpoint, *args, n=n)
     with open(log, "w") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
     plant = Plant(proc, gcs_port, None, endpoint, stats, log)
@@ -85,6 +83,13 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3):
         yield plant
     finally:
         stop_plant(proc, timeout_s=15)
+
+
+def plant_command(gcs: str, stats: Path, *args: str, n: int = 3) -> list[str]:
+    """``sitl-plant`` sending to the ground station at ``gcs`` (host:port), its vehicles on any free
+    ports, writing its stats to ``stats``, verbose (its log says when the flight starts)."""
+    return [sys.executable, "-m", "sitl_plant.cli", "--gcs", gcs, "--vehicle-ports", ",".join(["0"] * n),
+            "--stats-file", str(stats), "-v", *args]
 
 
 def _wait_until_ready(plant: Plant) -> None:

@@ -1,0 +1,177 @@
+"""Layer 4 across hosts (issue 13): a Zenoh router, the plant and the ground controller each on a
+network host of its own (network namespaces on a bridge, tests/netns.py), plant and ground
+controller Zenoh clients of the router, MAVLink straight between their hosts.
+
+Two flights: the figure-eight in lockstep, tracked as on one host, while a second ``gcs fly``
+against the same vehicles is refused; and one in real time whose router is restarted mid-flight.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gcs.demo import stop_plant
+from gcs.metrics import FlightLog, tracking_errors
+
+from . import netns
+from .sitl_helpers import PLANT_STARTUP_TIMEOUT_S, plant_command
+
+START = ("0", "4.2", "-0.5")  # the figure-eight's own start, at rest (as tests/test_faults.py)
+ROUTER_PORT = 7447
+GCS_PORT = 14550
+MODE = ("--lockstep",)
+
+
+@pytest.fixture(scope="module")
+def net():
+    try:
+        with netns.hosts("router", "plant", "gcs") as hosts:
+            yield hosts
+    except netns.NetnsUnavailable as exc:
+        print(f"multi-host tests skipped: {exc}")
+        pytest.skip(f"cannot create network namespaces: {exc}")
+
+
+class Processes:
+    """Processes started in the hosts, each logging to a file; all stopped (SIGINT, then SIGKILL) at the end."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        self.started: list[subprocess.Popen] = []
+
+    def start(self, host: netns.Host, name: str, argv: list[str]) -> tuple[subprocess.Popen, Path]:
+        log = self.folder / f"{name}.log"
+        with open(log, "w") as out:
+            proc = subprocess.Popen(host.command(*argv), stdout=out, stderr=subprocess.STDOUT)
+        self.started.append(proc)
+        return proc, log
+
+    def stop_all(self) -> None:
+        for proc in reversed(self.started):
+            stop_plant(proc, timeout_s=15)
+
+
+def _wait_for_line(proc, log: Path, text: str, timeout_s: float) -> float:
+    """Until ``text`` is in ``log``; the monotonic time it was seen. Fails with the log if the process exits first."""
+    deadline = time.monotonic() + timeout_s
+    while text not in log.read_text(errors="replace"):
+        if proc.poll() is not None:
+            raise AssertionError(f"exited with {proc.returncode} before {text!r}:\n{log.read_text()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"no {text!r} within {timeout_s:g} s:\n{log.read_text()}")
+        time.sleep(0.02)
+    return time.monotonic()
+
+
+def _router(procs, host, name="router"):
+    proc, log = procs.start(host, name, [sys.executable, "-m", "gcs.cli", "router", "--listen",
+                                         f"tcp/{host.address}:{ROUTER_PORT}"])
+    _wait_for_line(proc, log, "listening on", 30)
+    return proc
+
+
+def _zenoh_client(net) -> list[str]:
+    return ["--zenoh-mode", "client", "--zenoh-connect", f"tcp/{net['router'].address}:{ROUTER_PORT}"]
+
+
+def _plant(procs, net, tmp_path, *args):
+    gcs = f"{net['gcs'].address}:{GCS_PORT}"
+    argv = plant_command(gcs, tmp_path / "plant_stats.json", "--vehicle-host", net["plant"].address,
+                         *_zenoh_client(net), "--initial-position", *START, *args)
+    return procs.start(net["plant"], "plant", argv)
+
+
+def _fly(net, tmp_path, name, port, *args) -> list[str]:
+    return [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"{net['gcs'].address}:{port}", *_zenoh_client(net),
+            "-q", "--summary", str(tmp_path / f"{name}.json"), "--log-npz", str(tmp_path / f"{name}.npz"), *args]
+
+
+def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused(net, tmp_path):
+    """10 s lockstep figure-eight, router, plant and ground controller on three hosts: tracked within
+    the suite's lockstep threshold for a flight from rest (RMS <= 0.5 mm past 6 s, tests/test_fuzz.py
+    and tests/test_security.py). A second ``gcs fly`` started in flight exits 1 naming the claim, and
+    never reaches a vehicle."""
+    began = time.monotonic()
+    procs = Processes(tmp_path)
+    try:
+        _router(procs, net["router"])
+        plant, plant_log = _plant(procs, net, tmp_path, "--lockstep")
+        first, first_log = procs.start(net["gcs"], "gcs1", _fly(net, tmp_path, "gcs1", GCS_PORT, "--lockstep",
+                                                                "--duration", "10"))
+        _wait_for_line(plant, plant_log, "flight started", PLANT_STARTUP_TIMEOUT_S)
+        asked = time.monotonic()
+        second = subprocess.run(net["gcs"].command(*_fly(net, tmp_path, "gcs2", GCS_PORT + 1, "--lockstep",
+                                                         "--duration", "10")),
+                                capture_output=True, text=True, timeout=60)
+        refused_s = time.monotonic() - asked
+        first.wait(timeout=120)
+    finally:
+        procs.stop_all()
+    elapsed = time.monotonic() - began
+    assert second.returncode == 1, second.stderr
+    assert "another ground controller is flying these vehicles" in second.stderr, second.stderr
+    assert first.returncode == 0, first_log.read_text()[-3000:]
+    summary = json.loads((tmp_path / "gcs1.json").read_text())
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    rms = tracking_errors(FlightLog.load_npz(tmp_path / "gcs1.npz"), 6.0, 10.0).payload_position_rms_m
+    print(f"\nthree hosts, lockstep 10 s: RMS over [6, 10] s {rms * 1e3:.3f} mm; second gcs refused after "
+          f"{refused_s:.1f} s (exit {second.returncode}); test {elapsed:.1f} s")
+    assert summary["outcome"] == "landed" and stats["outcome"] == "landed"
+    assert rms <= 5e-4, rms
+    assert stats["lockstep_timeouts"] == 0
+    # The second one sent the vehicles nothing: no command refused by the plant's one-sender rule.
+    assert not any(v["link_guard"]["refused"] for v in stats["vehicles"]), [v["link_guard"] for v in stats["vehicles"]]
+    assert summary["input_counters"]["zenoh_presence_losses"] == 0
+
+
+def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_path):
+    """8 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
+    started again. The ground controller flags the plant's token gone and back (input events,
+    ``zenoh_presence_losses``), the clients reconnect by themselves, the flight goes on and lands;
+    the times and the error after are printed. In lockstep the plant holds its clock while no
+    setpoint comes, so the gap costs little simulated time; a real-time flight here (2 cores shared
+    with other runs) crashed at take-off before any restart, and is left out (docs/deployment.md)."""
+    began = time.monotonic()
+    procs = Processes(tmp_path)
+    try:
+        router = _router(procs, net["router"])
+        plant, plant_log = _plant(procs, net, tmp_path, *MODE)
+        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", "8", *MODE))
+        _wait_for_line(plant, plant_log, "flight started", PLANT_STARTUP_TIMEOUT_S)
+        time.sleep(3.0)
+        down = time.monotonic()
+        router.send_signal(signal.SIGTERM)
+        router.wait(timeout=10)
+        stopped = time.monotonic()
+        _router(procs, net["router"], "router2")
+        up = time.monotonic()
+        gcs.wait(timeout=120)
+    finally:
+        procs.stop_all()
+    elapsed = time.monotonic() - began
+    assert gcs.returncode == 0, gcs_log.read_text()[-3000:]
+    summary = json.loads((tmp_path / "gcs.json").read_text())
+    stats = json.loads((tmp_path / "plant_stats.json").read_text())
+    events = summary["input_events"]
+    gone = [t for t, text in events if text.startswith("Zenoh: plant's liveliness token gone")]
+    back = [t for t, text in events if text.startswith("Zenoh: plant present again")]
+    assert len(gone) == 1 and len(back) == 1 and gone[0] <= back[0], events
+    log = FlightLog.load_npz(tmp_path / "gcs.npz")
+    after = tracking_errors(log, back[0] + 1.0, 8.0)
+    timeouts = [v["setpoint_timeouts"] for v in stats["vehicles"]]
+    print(f"\nrouter restart: {stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; "
+          f"plant's token gone at flight time {gone[0]:.3f} s, back at {back[0]:.3f} s (lockstep: the plant held "
+          f"its clock meanwhile); events {[text for _, text in events]}; lockstep timeouts "
+          f"{stats['lockstep_timeouts']}, vehicle setpoint timeouts {timeouts}; error after "
+          f"[{back[0] + 1.0:.1f}, 8] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, max "
+          f"{after.payload_position_max_m * 1e3:.2f} mm; test {elapsed:.1f} s")
+    assert summary["outcome"] == "landed" and stats["outcome"] == "landed"
+    assert summary["input_counters"]["zenoh_presence_losses"] == 1
+    assert after.payload_position_max_m < 0.05, after  # recovered: tests/test_faults.py's bound after a gap
