@@ -3,9 +3,12 @@
 A flying ``gcs fly`` holds one liveliness token per vehicle it flies,
 ``<prefix>/gcs/active/<vehicle id>/<its Zenoh id>``. A second one, started against the same
 vehicles, declares its own, then asks who holds a token on any of them: finding another's, it
-withdraws and refuses (:class:`VehiclesTaken`) before it has sent a vehicle anything. Declaring
-before asking makes two started at the same moment both refuse rather than both fly; the one
-already flying never looks again, so a late-comer cannot stop it. A token lives as long as the
+withdraws and refuses (:class:`VehiclesTaken`) before it has sent a vehicle any command or
+request (its own HEARTBEAT, which commands nothing, aside). Declaring before asking makes two
+started together refuse rather than both fly, as long as each one's token has reached the router
+before the other asks (the declaration is not acknowledged: two started within a few
+milliseconds could both fly); the one already flying never looks again, so a late-comer cannot
+stop it. A token lives as long as the
 session that declared it: a ground controller that crashes or loses its network frees its
 vehicles when Zenoh notices (at once for a closed socket, after the lease, 10 s, otherwise), and
 one whose router restarts declares its tokens again as it reconnects.

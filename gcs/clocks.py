@@ -37,6 +37,9 @@ SYNC_WINDOW = 5
 # Lockstep ticks over which a mapping's lead is measured (VehicleClock.observe_held_tick): 80 ms at
 # 200 Hz, so a jump of the TIMESYNC mapping is followed within eight ticks.
 LEAD_WINDOW = 16
+# Largest lead believed (ms): two periods at 200 Hz; ArduCopter's measured 1-6 ms in flight. A larger
+# excess is a tick the plant stepped on to without our answer, not a mapping that leads.
+LEAD_LIMIT_MS = 10
 
 
 class ReferenceClock:
@@ -137,7 +140,7 @@ class VehicleClock:
         """A lockstep tick the plant holds: the vehicle's newest sample maps ``excess_ms`` past it.
 
         The plant holds its clock at that tick until it is answered, so no sample can be newer: a
-        positive excess is the mapping running ahead. Real ArduCopter's does, by 1-6 ms over UDP: its
+        positive excess is the mapping running ahead. Real ArduCopter's does, by 1-6 ms in flight over UDP: its
         TIMESYNC answer is the request's receive time less the time the request and the bytes queued
         behind it would take at the port's nominal baud (``GCS_MAVLINK::timesync_receive_timestamp_ns``,
         AP_HAL_SITL ``UARTDriver::receive_time_constraint_us``), a transmission UDP does not take.
@@ -146,8 +149,9 @@ class VehicleClock:
         ``LEAD_WINDOW`` ticks; a negative excess (a sample from an earlier tick: a slow or delayed
         link) counts as none, so a lagging vehicle is never made to look fresh.
         """
-        self.excesses.append(max(0, int(excess_ms) + self.lead_ms))
-        self.lead_ms = int(np.median(self.excesses))
+        self.excesses.append(min(LEAD_LIMIT_MS, max(0, int(excess_ms) + self.lead_ms)))
+        ranked = sorted(self.excesses)  # the median of at most 16 small ints: cheaper than numpy's, per vehicle per tick
+        self.lead_ms = ranked[(len(ranked) - 1) // 2]
 
     def reference_ms(self, boot_ms: int) -> int:
         """The reference time (whole ms) of a sample stamped ``boot_ms`` on the vehicle's clock.

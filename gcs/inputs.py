@@ -52,12 +52,10 @@ def reference_now(times: dict, vehicles: list, tolerance_s: float, held: bool) -
     mapping's ``tolerance_s``, so that a mapping a millisecond off cannot make this tick's payload
     sample look old. With ``held`` (a lockstep plant holding its clock at this cycle's payload
     sample until it is answered) no vehicle's counts at all: nothing can be newer than that tick,
-    and a vehicle that maps later has a mapping that runs ahead. Real ArduCopter's runs about 4 ms
-    ahead over UDP: its TIMESYNC answer is the request's receive time less the time the request and
-    the bytes queued behind it would take at the port's nominal baud
-    (``GCS_MAVLINK::timesync_receive_timestamp_ns``, AP_HAL_SITL ``UARTDriver::receive_time_constraint_us``),
-    a transmission a UDP link does not take. Taken for newer, it made every payload sample look
-    3 ms old, each cycle a gap flown on dead reckoning, whenever the mapping fell a millisecond later.
+    and a vehicle that maps later has a mapping that runs ahead (real ArduCopter's, by 1-6 ms in
+    flight over UDP: :meth:`gcs.clocks.VehicleClock.observe_held_tick` says why and corrects it).
+    Taken for newer, it made every payload sample look 3 ms old, each cycle a gap flown on dead
+    reckoning, whenever the mapping fell a millisecond later.
     """
     if held:
         return max(t for name, t in times.items() if name not in vehicles)

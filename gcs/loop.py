@@ -298,7 +298,10 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
                       "is each vehicle's MAV_SYSID / MAV_SYS_ID set?)" if links.unknown_systems else "")
             missing.append(f"no HEARTBEAT from vehicle id(s) {no_hb} on UDP {links.endpoint.address}{others}")
         no_att = [vid for vid, v in links.vehicles.items() if v.attitude is None]
-        if no_att and time.monotonic() >= next_stream_ask:
+        # Nothing goes to a vehicle before this ground controller holds the claim on the vehicles
+        # (gcs.claim): a second one must refuse having asked or commanded nothing (its HEARTBEAT aside).
+        may_send = claim is None or claim.taken
+        if no_att and may_send and time.monotonic() >= next_stream_ask:
             next_stream_ask = time.monotonic() + STREAM_ASK_PERIOD_S
             for vid in no_att:
                 links.ask_streams(vid, stream_rates(config.control_rate_hz))
@@ -315,8 +318,6 @@ def _wait_for_everything(config: FlyConfig, links: VehicleLinks, inputs, plant_g
                 next_sync = time.monotonic() + TIMESYNC_WAIT_PERIOD_S
                 links.request_timesync(list(links.vehicles))
             unsynced = links.unsynced()
-            if claim is not None and not claim.taken:
-                claim.take()
             if not unsynced:
                 return
             sync_deadline = sync_deadline or time.monotonic() + TIMESYNC_WAIT_S
@@ -557,15 +558,17 @@ class FlightLoop:
                     raise ConnectionTimeout("no new payload samples or vehicle telemetry from the plant for 3 s")
                 continue
             last_input_ns = time.monotonic_ns()
+            skipped = False
             if new_payload:
                 self._complete_tick(payload)
                 payload, link_sample = self.inputs.latest()
+                # a sample missed before this one: the plant may have stepped on without us (a lockstep
+                # timeout), and this tick's vehicle samples are no measure of the mapping's lead
+                skipped = self.last_payload_seq >= 0 and payload.header.seq - self.last_payload_seq > 1
                 if self.last_payload_seq >= 0:
                     self.counts["missed"] += max(0, payload.header.seq - self.last_payload_seq - 1)
                 self.last_payload_seq = payload.header.seq
                 state_ms = int(round(payload.header.sim_time * 1000))
-                if self.config.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
-                    self._measure_clock_leads(state_ms)
             else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
                 self.counts["fallback_cycles"] += 1
                 state_ms = newest_attitude_ms
@@ -575,6 +578,8 @@ class FlightLoop:
             if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
                 self._sync_clocks_exactly()  # before any of this tick's vehicle times is looked at
             self.last_phase = phase
+            if new_payload and not skipped and self.config.lockstep and phase == zenoh_link.PHASE_FLYING:
+                self._measure_clock_leads(state_ms)  # after the flight's first exact mapping, above
             if phase in (zenoh_link.PHASE_CRASHED, zenoh_link.PHASE_LANDED):
                 return "crashed" if phase == zenoh_link.PHASE_CRASHED else "landed"
             # Flight time of the state used: the payload sample's (exact, from the plant's step count),

@@ -3,7 +3,8 @@ network host of its own (network namespaces on a bridge, tests/netns.py), plant 
 controller Zenoh clients of the router, MAVLink straight between their hosts.
 
 Two flights: the figure-eight in lockstep, tracked as on one host, while a second ``gcs fly``
-against the same vehicles is refused; and one in real time whose router is restarted mid-flight.
+against the same vehicles is refused; and one, also in lockstep, whose router is restarted
+mid-flight (the plant holds its clock through the gap, so the vehicles' own failsafe is not reached).
 """
 
 from __future__ import annotations

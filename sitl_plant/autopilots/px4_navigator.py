@@ -52,8 +52,14 @@ INTEGER_PARAMS = {"RTL_CONE_ANG"}
 
 def braking_distance(speed: float, params: dict) -> float:
     """``math::trajectory::computeBrakingDistanceFromVelocity`` as ``Navigator::preproject_stop_point`` calls it (m)."""
-    jerk = params["MPC_JERK_AUTO"]
-    return speed * (speed / (2.0 * params["MPC_ACC_HOR"]) + 0.6 * jerk / jerk)
+    # accel_delay_max = 0.6 * jerk over the jerk: 0.6 s whatever MPC_JERK_AUTO is (and never a division by it)
+    return speed * (speed / (2.0 * horizontal_acceleration(params)) + 0.6)
+
+
+def horizontal_acceleration(params: dict) -> float:
+    """MPC_ACC_HOR, held to its documented minimum of 2 m/s^2 (multicopter_autonomous_params.c): PX4 takes
+    a PARAM_SET outside a parameter's range, and a value of 0 or less here would stop the plant."""
+    return max(2.0, float(params["MPC_ACC_HOR"]))
 
 
 def stop_point(position: np.ndarray, velocity: np.ndarray, params: dict) -> np.ndarray:
@@ -106,7 +112,7 @@ class Trajectory:
         """Advance ``dt`` s toward ``target_xy`` (2,) and ``target_z`` (m, down), or down at ``descent_mps``."""
         error = np.asarray(target_xy) - self.p[:2]
         distance = float(np.hypot(*error))
-        acc_xy = params["MPC_ACC_HOR"]
+        acc_xy = horizontal_acceleration(params)
         speed = min(params["MPC_XY_CRUISE"], math.sqrt(2.0 * acc_xy * distance))
         wanted = error / distance * speed if distance > 1e-6 else np.zeros(2)
         change = wanted - self.v[:2]
