@@ -62,6 +62,7 @@ from protocol.mavlink_link import (
 from . import px4_kernel as k
 from .px4_failsafe import TERMINATION, Action, nav_state, offboard_loss_action
 from .px4_navigator import DEFAULTS as NAVIGATOR_DEFAULTS, HOLD, LAND, RETURN, Navigator
+from .px4_navigator import INTEGER_PARAMS as NAVIGATOR_INTEGER_PARAMS
 from .base import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, STREAMED, SYS_STATUS_ID,
     Autopilot, Fleet, Setpoint, param_name, param_value,
@@ -104,7 +105,7 @@ DEFAULTS = {
     "CA_ROTOR_COUNT": 4,
 }
 INTEGER_PARAMS = {"IMU_GYRO_RATEMAX", "IMU_INTEG_RATE", "COM_OBL_RC_ACT", "NAV_RCL_ACT", "COM_RC_IN_MODE",
-                  "MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "CA_ROTOR_COUNT", "RTL_CONE_ANG"}
+                  "MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "CA_ROTOR_COUNT"} | NAVIGATOR_INTEGER_PARAMS
 # MAV_PARAM_ERROR values PX4 sends (common.xml); the pymavlink dialect here stops at READ_ONLY (5).
 PARAM_ERROR_TYPE_UNSUPPORTED, PARAM_ERROR_TYPE_MISMATCH = 6, 7
 PX4_KM = 0.05  # CA_ROTORi_KM default magnitude: the allocator's yaw per thrust (it normalises it away)

@@ -47,7 +47,7 @@ DEFAULTS = {  # their PX4 defaults, from the files named
     "RTL_RETURN_ALT": 60.0, "RTL_DESCEND_ALT": 30.0, "RTL_MIN_DIST": 10.0, "RTL_CONE_ANG": 45,  # rtl_params.c
     "NAV_ACC_RAD": 10.0, "NAV_MC_ALT_RAD": 0.8,  # navigator_params.c
 }
-INTEGER_PARAMS = {"RTL_CONE_ANG"}
+INTEGER_PARAMS = {"RTL_CONE_ANG"}  # of DEFAULTS, INT32 on PX4 (rtl_params.c): part of px4.INTEGER_PARAMS
 
 
 def braking_distance(speed: float, params: dict) -> float:
