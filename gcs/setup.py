@@ -11,7 +11,7 @@ The sequence, for every vehicle, each step confirmed before the next:
 4. for an autopilot that needs it (PX4), a setpoint stream at the control rate (level at the
    vehicle's heading, zero thrust) from :data:`PRESTREAM_S` before the mode change until the
    flight's first setpoints;
-5. the flying mode (GUIDED_NOGPS / OFFBOARD), confirmed by the HEARTBEAT;
+5. the flying mode (GUIDED_NOGPS / OFFBOARD), confirmed by the HEARTBEAT (all vehicles at once);
 6. arming, all vehicles at once. A refusal (pre-arm checks still failing) disarms the ones that
    armed and tries again after :data:`ARM_RETRY_S`, up to ``arm_timeout_s``; then it is an error
    naming the vehicle and what it said.
@@ -32,7 +32,7 @@ import numpy as np
 from protocol.mavlink_link import mavlink
 
 from . import autopilots
-from .autopilots.base import FORCE_DISARM, Autopilot
+from .autopilots.base import FORCE_DISARM, Autopilot, confirm_modes
 from .vehicles import VehicleError, VehicleLinks
 
 log = logging.getLogger("gcs")
@@ -156,8 +156,7 @@ def set_up(links: VehicleLinks, declared, control_rate_hz: float, arm_timeout_s:
         links.keepalive = stream
         _serve(links, PRESTREAM_S)
     try:
-        for vid in ids:
-            found[vid].enter_flying_mode(links, vid)
+        confirm_modes(links, [found[vid].enter_flying_mode(links, vid) for vid in ids])
         arm_all(links, ids, found, arm_timeout_s)
     except Exception:
         if stream is not None:

@@ -35,7 +35,7 @@ import logging
 from protocol.mavlink_link import COPTER_MODES, GUIDED_NOGPS, mavlink
 
 from ..vehicles import VehicleError, VehicleLinks, VehicleTelemetry
-from .base import Autopilot
+from .base import Autopilot, ModeChange
 
 log = logging.getLogger("gcs")
 
@@ -78,8 +78,8 @@ class ArduPilot(Autopilot):
             return f"EKF without an absolute horizontal position (EKF_STATUS_REPORT flags {flags:#x})"
         return None
 
-    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
-        self.set_mode(links, vid, "GUIDED_NOGPS", GUIDED_NOGPS)
+    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> ModeChange:
+        return self.set_mode(links, vid, "GUIDED_NOGPS", GUIDED_NOGPS)
 
     def in_flying_mode(self, v: VehicleTelemetry) -> bool:
         return v.custom_mode in (COPTER_MODES["GUIDED"], GUIDED_NOGPS)

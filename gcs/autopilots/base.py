@@ -41,8 +41,9 @@ class Autopilot:
         """None once the vehicle's state estimate is fit to fly on, else what it still lacks."""
         return None
 
-    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
-        """The mode that flies SET_ATTITUDE_TARGET; VehicleError if refused."""
+    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> "ModeChange":
+        """Ask for the mode that flies SET_ATTITUDE_TARGET (:meth:`set_mode`); :func:`confirm_modes` waits
+        for it."""
         raise NotImplementedError
 
     def in_flying_mode(self, v: VehicleTelemetry) -> bool:
@@ -65,25 +66,48 @@ class Autopilot:
                       f"echoed {got:g}" if got is not None else "no PARAM_VALUE echo")
             raise VehicleError(f"vehicle {vid}: could not set {name} = {value:g} ({detail}); {why}")
 
-    def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> None:
-        """DO_SET_MODE, then the HEARTBEAT's word for it: PX4 acknowledges a mode command twice (its
-        MAVLink receiver ACCEPTED at once, then the commander's own result, ``Commander::handle_command``),
-        so an ACCEPTED alone is not the mode. VehicleError if refused or not seen within MODE_CONFIRM_S."""
-        v = links.vehicles[vid]
+    def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> "ModeChange":
+        """DO_SET_MODE and its first ACK; :func:`confirm_modes` then waits for the HEARTBEAT's word for it."""
         result = links.command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params)
-        accepted_ns = v.acks[mavlink.MAV_CMD_DO_SET_MODE][1]
-        deadline = time.monotonic() + MODE_CONFIRM_S
-        while result == mavlink.MAV_RESULT_ACCEPTED and not self.in_flying_mode(v):
-            if time.monotonic() > deadline:
-                raise VehicleError(f"vehicle {vid} accepted {what} but its HEARTBEAT did not show it within "
-                                   f"{MODE_CONFIRM_S:g} s (custom_mode {v.custom_mode:#x})")
-            links.service()
-            later = v.acks[mavlink.MAV_CMD_DO_SET_MODE]
-            if later[1] > accepted_ns:
-                result, accepted_ns = later
-            time.sleep(0.005)
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise VehicleError(f"vehicle {vid} refused to enter {what}: {links.refusal(vid, result)}")
+        return ModeChange(self, vid, what, result, links.vehicles[vid].acks[mavlink.MAV_CMD_DO_SET_MODE][1])
+
+
+@dataclass
+class ModeChange:
+    """A mode command a vehicle has answered, waiting for its HEARTBEAT to show the mode."""
+
+    autopilot: Autopilot
+    vid: int
+    what: str
+    result: int
+    ack_ns: int
+
+
+def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
+    """Until every vehicle's HEARTBEAT shows the mode it accepted; VehicleError if one refused or is not
+    seen in it within MODE_CONFIRM_S. PX4 acknowledges a mode command twice (its MAVLink receiver ACCEPTED
+    at once, then the commander's own result, ``Commander::handle_command``), so an ACCEPTED alone is not
+    the mode. All vehicles wait together: a HEARTBEAT comes once a second, and one vehicle after another
+    would take a second each (a 12-vehicle set-up 12 s)."""
+    deadline = time.monotonic() + MODE_CONFIRM_S
+    waiting = list(changes)
+    while True:
+        for change in waiting:
+            later = links.vehicles[change.vid].acks[mavlink.MAV_CMD_DO_SET_MODE]
+            if later[1] > change.ack_ns:
+                change.result, change.ack_ns = later
+            if change.result != mavlink.MAV_RESULT_ACCEPTED:
+                raise VehicleError(f"vehicle {change.vid} refused to enter {change.what}: "
+                                   f"{links.refusal(change.vid, change.result)}")
+        waiting = [c for c in waiting if not c.autopilot.in_flying_mode(links.vehicles[c.vid])]
+        if not waiting:
+            return
+        if time.monotonic() > deadline:
+            c = waiting[0]
+            raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its HEARTBEAT did not show it within "
+                               f"{MODE_CONFIRM_S:g} s (custom_mode {links.vehicles[c.vid].custom_mode:#x})")
+        links.service()
+        time.sleep(0.005)
 
 
 # A disarm that the autopilot refuses while it thinks it is flying (ArduCopter

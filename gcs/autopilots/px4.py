@@ -40,7 +40,7 @@ import logging
 from protocol.mavlink_link import ALL_RATES, PX4_OFFBOARD, px4_main_mode
 
 from ..vehicles import VehicleLinks, VehicleTelemetry
-from .base import Autopilot
+from .base import Autopilot, ModeChange
 
 log = logging.getLogger("gcs")
 
@@ -78,8 +78,8 @@ class PX4(Autopilot):
                          "NAV_DLL_ACT": None if datalink is None else int(datalink),
                          "attitude_lead_s": [round(x, 4) for x in self.attitude_lead_s]}
 
-    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> None:
-        self.set_mode(links, vid, "OFFBOARD", PX4_OFFBOARD, 0)
+    def enter_flying_mode(self, links: VehicleLinks, vid: int) -> ModeChange:
+        return self.set_mode(links, vid, "OFFBOARD", PX4_OFFBOARD, 0)
 
     def in_flying_mode(self, v: VehicleTelemetry) -> bool:
         return px4_main_mode(v.custom_mode) == PX4_OFFBOARD
