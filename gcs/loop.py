@@ -362,8 +362,8 @@ class FlightLoop:
         self.vehicles = [links.vehicles[v] for v in self.ids]
         self.autopilots = autopilots or {}
         self.type_masks = np.array([self.autopilots[v].type_mask if v in self.autopilots else 0 for v in self.ids])
-        self.attitude_lead_s = np.array([self.autopilots[v].attitude_lead_s if v in self.autopilots else (0.0,) * 3
-                                         for v in self.ids])
+        self.attitude_lead_s = config.system.controller_gains.attitude_lead_scale * np.array(
+            [self.autopilots[v].attitude_lead_s if v in self.autopilots else (0.0,) * 3 for v in self.ids])
         self.leading = bool(self.attitude_lead_s.any())
         gains = config.system.controller_gains
         self.integral = PositionIntegral(gains.k_x0, gains.k_i0)  # off (k_i0 = 0) unless the system asks

@@ -60,6 +60,8 @@ class ControllerGains:
     on the payload position, for the constant forces real vehicles add (gcs/position_integral.py),
     one number for every axis or three (north, east, down); the payload's loop on each axis,
     ``s³ + k_v0 s² + k_x0 s + k_i0``, is stable only for ``k_i0 < k_x0 k_v0``.
+    ``attitude_lead_scale``, optional (1): the fraction of 1/P by which the attitude sent to an
+    autopilot that reads no rate feed-forward (PX4) leads the one commanded (gcs/autopilots/px4.py).
     """
 
     k_x0: float
@@ -69,10 +71,14 @@ class ControllerGains:
     k_q: float
     k_omega: float
     k_i0: float | tuple[float, float, float] = 0.0
+    attitude_lead_scale: float = 1.0
 
     def __post_init__(self):
         for name in ("k_x0", "k_v0", "k_R0", "k_Omega0", "k_q", "k_omega"):
             _require_positive(f"controller.{name}", getattr(self, name))
+        if not (np.isfinite(self.attitude_lead_scale) and 0.0 <= self.attitude_lead_scale <= 2.0):
+            raise SystemConfigError("controller.attitude_lead_scale",
+                                    f"must be within [0, 2] (a fraction of each vehicle's 1/P), got {self.attitude_lead_scale}")
         axes = self.k_i0_axes
         if axes.shape != (3,):
             raise SystemConfigError("controller.k_i0", f"one number or three (north, east, down), got {self.k_i0!r}")
@@ -432,12 +438,15 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
         ctrl = _table(doc, "controller", source)
         _known_keys(ctrl, ControllerGains.__slots__, "controller", source)
         integral = {}
+        if "attitude_lead_scale" in ctrl:
+            integral["attitude_lead_scale"] = _number(ctrl, "attitude_lead_scale", "controller", source)
         if isinstance(ctrl.get("k_i0"), list):
             integral["k_i0"] = tuple(_vector(ctrl["k_i0"], 3, "controller.k_i0", source))
         elif "k_i0" in ctrl:
             integral["k_i0"] = _number(ctrl, "k_i0", "controller", source)
         controller_gains = ControllerGains(
-            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__ if k != "k_i0"}, **integral
+            **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__
+               if k not in ("k_i0", "attitude_lead_scale")}, **integral
         )
         ap = _table(doc, "autopilot", source)
         _known_keys(ap, AttitudeGains.__slots__, "autopilot", source)

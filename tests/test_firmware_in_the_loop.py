@@ -146,19 +146,21 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
 
 
 @needs_px4
-def test_gcs_fly_sets_up_three_px4_firmwares_hovers_and_lands_them_disarmed(tmp_path):
-    """The ground controller as it is, against the real PX4: pre-arm setpoint stream, OFFBOARD,
-    arming, a hover 0.5 m over the stand, the return and the landing, disarmed (the figure-eight,
-    4 1/2 minutes here, is bench.paper_example's: README "Real firmware in the loop")."""
-    system = load_system("lee2014_px4")
-    summary = run_demo(DemoConfig(system=system, system_name="lee2014_px4", duration_s=8.0, lockstep=True,
-                                  out=tmp_path, plots=False, progress=False, plant_args=("--firmware", "px4"),
-                                  trajectory="hover"))
+def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_lands(tmp_path):
+    """The ground controller as it is, against three real PX4s (issue 11's row "three real PX4
+    firmwares", floor 5 cm): COM_OBL_RC_ACT set and verified, the pre-arm setpoint stream, OFFBOARD,
+    arming, the paper's figure-eight from its start at rest, the return and the landing, disarmed.
+    Measured with lee2014_px4's attitude lead at 0.95 / MC_*_P: 2.26 and 2.85 cm RMS over [10, 20] s
+    (4.43 and 4.85 cm at the full 1 / P), no dead reckoning, 5-7 lockstep timeouts; about a minute."""
+    summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=20.0,
+                                  lockstep=True, out=tmp_path, plots=False, progress=False,
+                                  plant_args=("--firmware", "px4"), initial_position=(0.0, 4.2, -0.5)))
     plant = json.loads((tmp_path / "plant_stats.json").read_text())
     assert summary["outcome"] == "landed", (summary["outcome"], summary["input_events"], plant["outcome"])
-    assert summary["control_errors"] == 0 and summary["setpoints_sent"] > 0
-    assert not any(v["armed"] for v in plant["vehicles"])
+    assert tuple(summary["window_s"]) == (10.0, 20.0)
+    assert summary["payload_position_rms_m"] <= 0.05, summary["payload_position_rms_m"]
     log = np.load(tmp_path / "states.npz")
-    held = (log["t"] >= 4.0) & (log["t"] <= 8.0)
-    error = np.linalg.norm(log["x0"][held] - log["x0_des"][held], axis=1)
-    assert np.sqrt(np.mean(error ** 2)) < 0.05, error.max()  # the px4 floor of issue 11
+    assert log["tension"][log["t"] >= 2.0].min() > 0.0
+    assert summary["input_counters"]["dead_reckoning_cycles"] <= 5, summary["input_counters"]
+    assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
+    assert not any(v["armed"] for v in plant["vehicles"])

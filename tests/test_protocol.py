@@ -68,6 +68,8 @@ def _mutate(doc, path, value):
         (("payload", "box_m"), [1.0, -0.8, 0.2], "payload.box_m", "> 0"),
         (("controller", "ki0"), 0.4, "controller", "unknown key\\(s\\) \\['ki0'\\]"),  # a misspelled k_i0
         (("controller", "k_i0"), 16.0, "controller.k_i0", "unstable"),  # lee2014: k_x0 k_v0 = 16
+        (("controller", "attitude_lead_scale"), 2.5, "controller.attitude_lead_scale", r"within \[0, 2\]"),
+        (("controller", "attitude_lead_scale"), float("nan"), "controller.attitude_lead_scale", "not finite"),
         (("autopilot", "k_r"), 8.0, "autopilot", "unknown key"),
     ],
 )
