@@ -9,7 +9,10 @@ Prints, in one run and side by side:
   MAVLink/UDP and Zenoh on loopback, n = 3, 200 Hz): payload RMS over the last
   10 s, loop latency (state time to setpoint arrival at the plant) p50/p99/max,
   missed control periods, controller compute time;
-- medians over the runs.
+- medians over the runs;
+- the ratios issue 13 asks this shared machine to show: latency p50 over that of a bare
+  two-process UDP + Zenoh echo (``bench.echo_baseline``, target <= 3x), and missed periods over
+  the bare busy-waiting loop's (target <= 1.5x), both baselines measured in the same run.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.echo_baseline import measure as echo_baseline
 from gcs.demo import DemoConfig, run_demo
 from protocol.system import load_system
 
@@ -58,6 +62,9 @@ def main(argv=None) -> int:
         print(f"machine baseline, bare 200 Hz {name} loop for 10 s: lateness p50 {b['lateness_p50_ms']:.3f} ms, "
               f"p99 {b['lateness_p99_ms']:.2f} ms, max {b['lateness_max_ms']:.1f} ms, "
               f"{b['missed_periods']} of {b['periods']} periods missed")
+    echo = echo_baseline()
+    print(f"machine baseline, bare two-process UDP + Zenoh echo at 200 Hz for 10 s: latency p50 {echo['p50_ms']:.3f} ms, "
+          f"p99 {echo['p99_ms']:.2f} ms, max {echo['max_ms']:.1f} ms ({echo['replies']} of {echo['expected']} replies)")
     rows = []
     for k in range(args.runs):
         s = run_demo(DemoConfig(system=system, duration_s=args.duration, out=args.out / f"run{k}", plots=False,
@@ -78,9 +85,18 @@ def main(argv=None) -> int:
     print(f"| median | {med['rms_mm']:.3f} | {med['p50']:.2f} | {med['p99']:.2f} | {med['max']:.0f} | "
           f"{med['missed']:.0f} | {med['compute_p50']:.2f} |")
     print("targets: RMS <= 5 mm, p50 <= 1 ms, p99 <= 3 ms, no missed periods")
+    latency_ratio = med["p50"] / echo["p50_ms"]
+    # per 5000 periods, so that flights and the 10 s baseline loop compare; one missed period floors the baseline
+    missed_rate = med["missed"] / float(np.median([r["periods"] for r in rows])) * 5000
+    spin_rate = max(spin["missed_periods"], 1) / spin["periods"] * 5000
+    print(f"ratios: latency p50 {med['p50']:.2f} ms over the echo's {echo['p50_ms']:.3f} ms = {latency_ratio:.1f}x "
+          f"(target <= 3x); missed periods {missed_rate:.1f} per 5000 over the busy-waiting loop's "
+          f"{spin_rate:.1f} (at least 1 counted) = {missed_rate / spin_rate:.1f}x (target <= 1.5x)")
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "realtime.json").write_text(json.dumps({"baseline": base, "baseline_busy_wait": spin, "runs": rows,
-                                                        "median": med}, indent=2))
+    (args.out / "realtime.json").write_text(json.dumps({"baseline": base, "baseline_busy_wait": spin, "echo": echo,
+                                                        "runs": rows, "median": med,
+                                                        "latency_over_echo": latency_ratio,
+                                                        "missed_over_busy_wait": missed_rate / spin_rate}, indent=2))
     return 0
 
 

@@ -112,6 +112,7 @@ class PlantStats:
     outcome: str = "running"
     flight_started_s: float | None = None
     flight_ended_s: float | None = None
+    flight_wall_s: float | None = None  # wall-clock seconds from the flight's start to its end (lockstep throughput)
     release_thrust_ratio: float | None = None  # the vehicles' summed thrust over the system's weight when the stand let go
     inbox_overflows: int = 0  # datagrams dropped because INBOX_LIMIT were already waiting (a flood)
     handler_errors: dict = field(default_factory=dict)  # "TYPE: Exception" -> messages an autopilot failed on
@@ -174,6 +175,7 @@ class PlantServer:
                        for i in range(n)]
         self.phase = zenoh_link.PHASE_HELD
         self.sim_time = 0.0
+        self._flight_started_wall: float | None = None  # time.monotonic() when the stand let go
         self.flight_start = None
         self.seq = 0
         self.stats = PlantStats()
@@ -571,6 +573,7 @@ class PlantServer:
                 self.flight_start = self.sim_time
                 self._flight_start_step = self._step_index
                 self.stats.flight_started_s = self.sim_time
+                self._flight_started_wall = time.monotonic()
                 self.stats.release_thrust_ratio = float(self._thrust.sum() / (self.system.total_mass * self.system.gravity))
                 log.info("flight started at t=%.3f s", self.sim_time)
                 self._broadcast(mavlink.MAV_SEVERITY_NOTICE, f"flight started at t={self.sim_time:.3f}s")
@@ -622,6 +625,8 @@ class PlantServer:
         self.phase = phase
         self.stats.outcome = outcome
         self.stats.flight_ended_s = self.sim_time
+        if self.flight_start is not None:
+            self.stats.flight_wall_s = time.monotonic() - self._flight_started_wall
         log.warning(text)
         self._broadcast(mavlink.MAV_SEVERITY_CRITICAL if outcome == "crash" else mavlink.MAV_SEVERITY_NOTICE, text)
 
@@ -718,6 +723,7 @@ class PlantServer:
             "sim_time_s": self.sim_time,
             "flight_started_s": self.stats.flight_started_s,
             "flight_ended_s": self.stats.flight_ended_s,
+            "flight_wall_s": self.stats.flight_wall_s,
             "release_thrust_ratio": self.stats.release_thrust_ratio,
             "ticks": self.stats.ticks,
             "overruns": self.stats.overruns,
