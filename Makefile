@@ -23,6 +23,7 @@ bench: $(STAMP)
 	$(PY) -m bench.firmware_physics_steps
 	$(PY) -m bench.realtime
 	$(PY) -m bench.lockstep_throughput
+	$(PY) -m bench.realtime_scale
 	$(PY) -m bench.paper_example --out bench/results
 	$(PY) -m bench.profile_figures --runs bench/results/wire
 

@@ -28,6 +28,7 @@ class DemoConfig:
     system: System
     system_name: str = "lee2014"
     duration_s: float = 20.0
+    control_rate_hz: float = 200.0  # the ground controller's rate and the plant's telemetry rate
     lockstep: bool = False
     out: Path = Path("runs/demo")
     plots: bool = True
@@ -49,7 +50,7 @@ def run_demo(config: DemoConfig) -> dict:
     stats_file = out / "plant_stats.json"
     fly_config = FlyConfig(
         system=config.system, trajectory=config.trajectory, duration_s=config.duration_s,
-        bind=("127.0.0.1", config.gcs_port),
+        control_rate_hz=config.control_rate_hz, bind=("127.0.0.1", config.gcs_port),
         zenoh_connect=(), tlog_path=str(out / "telemetry.tlog"), feedforward=config.feedforward,
         progress=config.progress, compensate_s=compensation_s(config), lockstep=config.lockstep,
         # In lockstep the plant waits for us, so waiting longer for a late sample costs nothing and
@@ -70,7 +71,8 @@ def run_demo(config: DemoConfig) -> dict:
         with GroundStation(fly_config) as station:
             cmd = [sys.executable, "-m", "sitl_plant.cli", "--system", config.system_name,
                    "--gcs", "%s:%d" % station.mavlink_address, "--vehicle-ports", ",".join(["0"] * config.system.n),
-                   "--zenoh-listen", endpoint, "--stats-file", str(stats_file), "-v", *config.plant_args]
+                   "--zenoh-listen", endpoint, "--stats-file", str(stats_file), "-v",
+                   "--telemetry-rate", f"{config.control_rate_hz:g}", *config.plant_args]
             if config.lockstep:
                 cmd.append("--lockstep")
             if config.impair:
