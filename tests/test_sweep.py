@@ -22,12 +22,23 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
     assert m["without_compensation"] == {"0%": 0, "30%": None}
 
 
-def test_a_small_sweep_writes_its_map_and_cells(tmp_path):
-    config = SweepConfig(delays_ms=(0, 20), losses_pct=(10,), compensation=(True,), duration_s=3.0, threshold_m=1.0,
-                         workers=2, out=tmp_path)
-    result = run_sweep(config)
-    assert (tmp_path / "robustness_map.png").stat().st_size > 0
-    saved = json.loads((tmp_path / "sweep.json").read_text())
-    assert len(saved["cells"]) == 2 and all(c["outcome"] == "landed" for c in saved["cells"]), saved["cells"]
-    assert saved["margins_ms"]["with_compensation"]["10%"] == 20
-    assert result["cells"][0]["rms_m"] > 0
+def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
+    """Two lockstep cells flown two at a time, then one after the other: the same outcomes, margins
+    and RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
+    0.3356 and 0.3239-0.3242 m; two serial runs of one cell differed by 4e-5 m (1.2e-4 relative), the
+    loss pattern's timing against the take-off, so the RMS is compared to 3e-3 relative."""
+    runs = {}
+    for workers in (2, 1):
+        config = SweepConfig(delays_ms=(0, 20), losses_pct=(10,), compensation=(True,), duration_s=3.0,
+                             threshold_m=0.5, workers=workers, out=tmp_path / f"workers{workers}")
+        runs[workers] = run_sweep(config)
+    parallel, serial = runs[2], runs[1]
+    assert (tmp_path / "workers2" / "robustness_map.png").stat().st_size > 10_000  # a rendered map, not an empty file
+    saved = json.loads((tmp_path / "workers2" / "sweep.json").read_text())
+    assert saved["cells"] == parallel["cells"]
+    assert [c["outcome"] for c in parallel["cells"]] == [c["outcome"] for c in serial["cells"]] == ["landed"] * 2
+    assert parallel["margins_ms"] == serial["margins_ms"] == {"with_compensation": {"10%": 20}}
+    for a, b in zip(parallel["cells"], serial["cells"]):
+        assert (a["delay_ms"], a["loss_pct"]) == (b["delay_ms"], b["loss_pct"])
+        assert abs(a["rms_m"] - b["rms_m"]) <= 3e-3 * b["rms_m"], (a, b)
+        assert 0.1 < a["rms_m"] < 1.0, a  # 3x the measured 0.34 m above; a take-off that went nowhere below
