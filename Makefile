@@ -1,18 +1,28 @@
-# Every target builds .venv (and reinstalls) when it is missing or pyproject.toml changed.
+# Every target builds .venv (and reinstalls) when it is missing or pyproject.toml changed: the
+# package and its plots for the demo and the bench (691 MB), the test tools on top for make test.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
 .PHONY: test bench demo demo-lockstep paper clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	$(PY) -m pip install --quiet -e '.[plots]'
 	touch $(STAMP)
 
-test: $(STAMP)
+# MAVProxy (one test runs it as a third-party ground station) without its declared dependencies:
+# vtk (565 MB) and opencv (290 MB) are for its map and GUI modules, which the test never loads; the
+# "test" extra holds what its console mode imports.
+$(TEST_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8'
+	touch $(TEST_STAMP)
+
+test: $(TEST_STAMP)
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
