@@ -140,6 +140,9 @@ class Controller:
             raise ValueError(f"backend must be 'compiled' or 'numpy', got {backend!r}")
         self.system = system
         self.gains = gains if gains is not None else system.controller_gains
+        # The link gains per vehicle, by the autopilot that flies it (ControllerGains.link_gains).
+        per_vehicle = np.array([self.gains.link_gains_for(profile) for profile in system.autopilots], dtype=float)
+        self.k_q, self.k_omega = per_vehicle[:, 0].copy(), per_vehicle[:, 1].copy()
         self.feedforward = feedforward
         self.backend = backend
         p = system.allocation
@@ -411,7 +414,7 @@ class Controller:
         e_omega = omega - omega_d + q_omega_d[:, None] * q  # omega + hat(q)^2 omega_d
         # hat(q)^2 x = q (q.x) - x
         proj_dot = np.einsum("ij,ij->i", q, omega_d_dot)[:, None] * q - omega_d_dot
-        inner = -k.k_q * e_q - k.k_omega * e_omega - q_omega_d[:, None] * q_dot - proj_dot
+        inner = -self.k_q[:, None] * e_q - self.k_omega[:, None] * e_omega - q_omega_d[:, None] * q_dot - proj_dot
         link_accel = project_tangent(q, inner)  # the closed-loop domega_i/dt (dotwif), for prediction
         u_perp = ml[:, None] * cross(q, inner) + m[:, None] * (a - qa[:, None] * q)
         u = u_par + u_perp
@@ -473,7 +476,8 @@ class _CompiledLaw:
         self._vehicles = (c(s.vehicle_mass, dtype=float), c(s.link_length, dtype=float),
                           c(s.yaw_reference, dtype=float))
         self._max_thrust = c(np.broadcast_to(s.max_thrust, (s.n,)), dtype=float)
-        self._gains = tuple(float(g) for g in (k.k_x0, k.k_v0, k.k_R0, k.k_Omega0, k.k_q, k.k_omega))
+        self._gains = (*(float(g) for g in (k.k_x0, k.k_v0, k.k_R0, k.k_Omega0)),
+                       c(controller.k_q, dtype=float), c(controller.k_omega, dtype=float))
         self._zeros = np.zeros((s.n, 3))
         self._zeros_attitude = np.zeros((s.n, 3, 3))
 

@@ -319,7 +319,8 @@ def update(mode, x0, v0, R0, W0, q, omega_measured, R_vehicle, pos, att, w_d,
            ff_omega_d, ff_omega_d_dot, ff_attitude, ff_body_rate,
            m0, g, J0, J0_inv, pinv, bias, attach, vehicle_mass, link_length, b1, max_thrust,
            kx, kv, kR, kW, kq, kw):
-    """One cycle of the control law (:meth:`gcs.control.Controller.update`).
+    """One cycle of the control law (:meth:`gcs.control.Controller.update`); ``kq``, ``kw`` (n,): each
+    vehicle's link gains.
 
     ``ff_*`` are the feed-forward along the reference (used by modes CLOSED_LOOP for the
     body rate and REFERENCE for everything; ignored by ZERO). Returns ``status`` and the
@@ -401,7 +402,7 @@ def update(mode, x0, v0, R0, W0, q, omega_measured, R_vehicle, pos, att, w_d,
         for a in range(3):
             e_omega = omega[j, a] - omega_d[j, a] + q_omega_d * q[j, a]   # omega + hat(q)^2 omega_d
             proj_dot = q_omega_d_dot * q[j, a] - omega_d_dot[j, a]        # hat(q)^2 domega_d/dt
-            inner[a] = -kq * e_q[a] - kw * e_omega - q_omega_d * q_dot[a] - proj_dot
+            inner[a] = -kq[j] * e_q[a] - kw[j] * e_omega - q_omega_d * q_dot[a] - proj_dot
         along = _dot(q[j], inner)
         for a in range(3):
             link_accel[j, a] = inner[a] - along * q[j, a]  # the closed-loop domega_i/dt (dotwif)

@@ -62,6 +62,10 @@ class ControllerGains:
     ``s³ + k_v0 s² + k_x0 s + k_i0``, is stable only for ``k_i0 < k_x0 k_v0``.
     ``attitude_lead_scale``, optional (1): the fraction of 1/P by which the attitude sent to an
     autopilot that reads no rate feed-forward (PX4) leads the one commanded (gcs/autopilots/px4.py).
+    ``link_gains``, optional: ``((profile, k_q, k_omega), ...)``, the link-direction gains of the
+    vehicles flown by that autopilot profile (TOML: ``[controller.px4] k_q = 4``...), since the link
+    loop runs through each vehicle's own attitude response; the payload's gains are one loop, shared.
+    A profile not listed takes ``k_q, k_omega``.
     """
 
     k_x0: float
@@ -72,6 +76,7 @@ class ControllerGains:
     k_omega: float
     k_i0: float | tuple[float, float, float] = 0.0
     attitude_lead_scale: float = 1.0
+    link_gains: tuple = ()
 
     def __post_init__(self):
         for name in ("k_x0", "k_v0", "k_R0", "k_Omega0", "k_q", "k_omega"):
@@ -79,6 +84,12 @@ class ControllerGains:
         if not (np.isfinite(self.attitude_lead_scale) and 0.0 <= self.attitude_lead_scale <= 2.0):
             raise SystemConfigError("controller.attitude_lead_scale",
                                     f"must be within [0, 2] (a fraction of each vehicle's 1/P), got {self.attitude_lead_scale}")
+        for entry in self.link_gains:
+            profile, k_q, k_omega = entry
+            if profile not in AUTOPILOTS:
+                raise SystemConfigError(f"controller.{profile}", f"not an autopilot profile; one of {AUTOPILOTS}")
+            _require_positive(f"controller.{profile}.k_q", k_q)
+            _require_positive(f"controller.{profile}.k_omega", k_omega)
         axes = self.k_i0_axes
         if axes.shape != (3,):
             raise SystemConfigError("controller.k_i0", f"one number or three (north, east, down), got {self.k_i0!r}")
@@ -88,6 +99,13 @@ class ControllerGains:
             if k >= self.k_x0 * self.k_v0:
                 raise SystemConfigError("controller.k_i0", f"{k:g} >= k_x0 * k_v0 = {self.k_x0 * self.k_v0:g}: the "
                                         "payload's position loop s^3 + k_v0 s^2 + k_x0 s + k_i0 would be unstable")
+
+    def link_gains_for(self, profile: str) -> tuple[float, float]:
+        """(k_q, k_omega) of a vehicle flown by ``profile``."""
+        for name, k_q, k_omega in self.link_gains:
+            if name == profile:
+                return float(k_q), float(k_omega)
+        return float(self.k_q), float(self.k_omega)
 
     @property
     def k_i0_axes(self) -> np.ndarray:
@@ -436,8 +454,22 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             raise SystemConfigError("payload", "give inertia_kgm2 or box_m", source)
 
         ctrl = _table(doc, "controller", source)
-        _known_keys(ctrl, ControllerGains.__slots__, "controller", source)
+        # per-profile link gains are [controller.<profile>] tables, not a key of their own
+        _known_keys(ctrl, (*(k for k in ControllerGains.__slots__ if k != "link_gains"), *AUTOPILOTS), "controller",
+                    source)
         integral = {}
+        per_profile = []
+        for profile in AUTOPILOTS:
+            if profile in ctrl:
+                table = ctrl[profile]
+                if not isinstance(table, dict):
+                    raise SystemConfigError(f"controller.{profile}", "must be a table: [controller.%s] k_q = ..., "
+                                            "k_omega = ..." % profile, source)
+                _known_keys(table, ("k_q", "k_omega"), f"controller.{profile}", source)
+                per_profile.append((profile, _number(table, "k_q", f"controller.{profile}", source),
+                                    _number(table, "k_omega", f"controller.{profile}", source)))
+        if per_profile:
+            integral["link_gains"] = tuple(per_profile)
         if "attitude_lead_scale" in ctrl:
             integral["attitude_lead_scale"] = _number(ctrl, "attitude_lead_scale", "controller", source)
         if isinstance(ctrl.get("k_i0"), list):
@@ -446,7 +478,7 @@ def system_from_dict(doc: dict[str, Any], source: str = "") -> System:
             integral["k_i0"] = _number(ctrl, "k_i0", "controller", source)
         controller_gains = ControllerGains(
             **{k: _number(ctrl, k, "controller", source) for k in ControllerGains.__slots__
-               if k not in ("k_i0", "attitude_lead_scale")}, **integral
+               if k not in ("k_i0", "attitude_lead_scale", "link_gains")}, **integral
         )
         ap = _table(doc, "autopilot", source)
         _known_keys(ap, AttitudeGains.__slots__, "autopilot", source)

@@ -275,3 +275,33 @@ def test_degraded_allocation_spends_the_wrench_on_the_vehicles_left(n, lost, ful
         Controller(system).degraded([n])
     with pytest.raises(ControlError, match="lost_link_forces"):
         Controller(system).degraded(lost).update(0.0, state, Hover().at(0.0), lost_link_forces=np.full((1, 3), np.nan))
+
+
+def test_link_gains_per_autopilot_profile_give_each_vehicle_its_own_link_loop(system):
+    """ControllerGains.link_gains: a vehicle flown by a profile listed takes that profile's k_q, k_omega
+    (a mixed fleet's ArduCopter its 9, 6, its PX4 4, 4); the rest the table's own. Each link's error
+    dynamics are then the paper's with its own gains, in the compiled law as in the numpy one."""
+    gains = dataclasses.replace(system.controller_gains, link_gains=(("ardupilot", 9.0, 6.0), ("px4", 4.0, 3.0)))
+    mixed = dataclasses.replace(system.with_autopilots(("ideal", "ardupilot", "px4")), controller_gains=gains)
+    ctrl = Controller(mixed)
+    k = system.controller_gains
+    np.testing.assert_array_equal(ctrl.k_q, [k.k_q, 9.0, 4.0])
+    np.testing.assert_array_equal(ctrl.k_omega, [k.k_omega, 6.0, 3.0])
+    rng = np.random.default_rng(7)
+    state = random_state(mixed, rng, speed=0.5)
+    ref = figure_eight().at(3.0)
+    cmd = ctrl.update(0.0, state, ref)
+    _assert_same_commands(cmd, Controller(mixed, backend="numpy").update(0.0, state, ref))
+    _, acc = _simplified(mixed, state, cmd)
+    _, _, mu_jet = ctrl.desired_link_jets(state, ref, 3)
+    qd = -taylor.normalize(mu_jet)
+    wd, wd_dot = cross(qd[0], qd[1]), cross(qd[0], 2 * qd[2])
+    q, w = state.q, state.omega
+    qwd = np.einsum("ij,ij->i", q, wd)[:, None]
+    expected = (-ctrl.k_q[:, None] * cross(cmd.q_d, q) - ctrl.k_omega[:, None] * (w - project_tangent(q, wd))
+                - qwd * cross(w, q) + project_tangent(q, wd_dot))
+    np.testing.assert_allclose(acc.link_angular_accel, expected, atol=1e-9)
+    # The same fleet on one gain set would command other link accelerations for vehicles 2 and 3 only.
+    plain = Controller(system.with_autopilots(("ideal", "ardupilot", "px4"))).update(0.0, state, ref)
+    np.testing.assert_allclose(plain.thrust[0], cmd.thrust[0], rtol=0, atol=1e-12)
+    assert np.abs(plain.thrust[1:] - cmd.thrust[1:]).max() > 1e-6

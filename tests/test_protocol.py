@@ -70,6 +70,11 @@ def _mutate(doc, path, value):
         (("controller", "k_i0"), 16.0, "controller.k_i0", "unstable"),  # lee2014: k_x0 k_v0 = 16
         (("controller", "attitude_lead_scale"), 2.5, "controller.attitude_lead_scale", r"within \[0, 2\]"),
         (("controller", "attitude_lead_scale"), float("nan"), "controller.attitude_lead_scale", "not finite"),
+        (("controller", "px4"), {"k_q": 4.0, "k_omega": -1.0}, "controller.px4.k_omega", "> 0"),
+        (("controller", "px4"), {"k_q": 4.0, "kw": 4.0}, "controller.px4", "unknown key"),
+        (("controller", "px4"), 4.0, "controller.px4", "must be a table"),
+        (("controller", "betaflight"), {"k_q": 4.0, "k_omega": 4.0}, "controller", "unknown key"),
+        (("controller", "link_gains"), [["px4", 4.0, 4.0]], "controller", "unknown key"),
         (("autopilot", "k_r"), 8.0, "autopilot", "unknown key"),
     ],
 )
