@@ -391,6 +391,7 @@ class FlightLoop:
         self.waiting_over_stand = False
         self.last_phase = None
         self.plant_present = inputs.presence.ready  # the plant's liveliness token seen (Zenoh reaches it: router, network, plant)
+        self.presence_losses_seen = inputs.presence.losses  # its disappearances before the flight are not the flight's
 
     # -- inputs ----------------------------------------------------------------------
 
@@ -601,15 +602,18 @@ class FlightLoop:
         """Flag the plant's liveliness token going and coming back: Zenoh lost the path to the plant
         (a router restarted, a network cut, the plant's session closed), which stale samples alone
         cannot tell from a slow plant. The samples' own staleness drives what is flown."""
-        present = self.inputs.presence.ready
-        if present == self.plant_present:
+        presence = self.inputs.presence
+        present, losses = presence.ready, presence.losses
+        new_losses = losses - self.presence_losses_seen
+        if present == self.plant_present and not new_losses:
             return
-        self.plant_present = present
-        if present:
-            self._say(t, "Zenoh: plant present again (liveliness token back)")
-        else:
+        for _ in range(new_losses):  # each one, however short: the flag alone can be back before we look
             self.counts["zenoh_presence_losses"] += 1
             self._say(t, "Zenoh: plant's liveliness token gone (router, network or plant down?)")
+        self.presence_losses_seen = losses
+        if present and (new_losses or not self.plant_present):
+            self._say(t, "Zenoh: plant present again (liveliness token back)")
+        self.plant_present = present
 
     def _measure_clock_leads(self, tick_ms: int) -> None:
         """A lockstep tick the plant holds: how far each vehicle's clock mapping runs past it

@@ -246,18 +246,24 @@ class PlantPresence:
     """Whether a plant is there, from its liveliness tokens: ``ready`` once it publishes, ``starting``
     while it is up but still getting ready (both False when no plant is reachable).
 
-    Updated on Zenoh's thread (liveliness is rare and the callback only sets a flag).
+    Updated on Zenoh's thread (liveliness is rare and the callback only sets a flag). ``losses``
+    counts the ready token's disappearances, so that a reader polling ``ready`` now and then cannot
+    miss a loss shorter than its polling (a router restarted in 0.8 s while the reader waited).
     """
 
     def __init__(self, session, prefix: str):
         k = keys(prefix)
         self.ready = False
         self.starting = False
+        self.losses = 0
         self._subs = [session.liveliness().declare_subscriber(k.alive, self._on_ready, history=True),
                       session.liveliness().declare_subscriber(k.starting, self._on_starting, history=True)]
 
     def _on_ready(self, sample):
-        self.ready = _is_put(sample)
+        present = _is_put(sample)
+        if self.ready and not present:
+            self.losses += 1
+        self.ready = present
 
     def _on_starting(self, sample):
         self.starting = _is_put(sample)

@@ -74,3 +74,18 @@ def test_released_or_closed_claims_free_the_vehicles(router):
     assert _until(lambda: VehicleClaim(second_session, PREFIX, [2]).holders() == {2: {crashed.zid}})
     crashed_session.close()  # a ground controller that dies: its socket closes, its tokens go at once
     assert _until(lambda: VehicleClaim(second_session, PREFIX, [2]).holders() == {})
+
+
+def test_plant_presence_counts_a_loss_even_when_the_token_is_back_before_anyone_looks(router):
+    """PlantPresence.losses: the ground controller polls ``ready`` once a cycle, and a router restarted
+    in 0.8 s took the plant's token away and back while it waited (tests/test_multihost.py)."""
+    plant_session, gcs_session = router(), router()
+    alive = zenoh_link.keys(PREFIX).alive
+    presence = zenoh_link.PlantPresence(gcs_session, PREFIX)
+    token = plant_session.liveliness().declare_token(alive)
+    assert _until(lambda: presence.ready)
+    assert presence.losses == 0
+    token.undeclare()
+    token = plant_session.liveliness().declare_token(alive)
+    assert _until(lambda: presence.losses == 1 and presence.ready)
+    presence.close()

@@ -132,8 +132,14 @@ def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused
     assert summary["input_counters"]["zenoh_presence_losses"] == 0
 
 
+# Long enough that the restart, 3 s of wall time into the flight, falls inside it with a second of
+# flight after it at the lockstep speeds seen here (2.5x real time idle: the restart near 7.5 s; a
+# loaded machine is slower, so earlier). At 8 s the restart came back at 7.8 s (2026-12-17).
+RESTART_FLIGHT_S = 12.0
+
+
 def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_path):
-    """8 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
+    """12 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
     started again. The ground controller flags the plant's token gone and back (input events,
     ``zenoh_presence_losses``), the clients reconnect by themselves, the flight goes on and lands;
     the times and the error after are printed. In lockstep the plant holds its clock while no
@@ -144,7 +150,7 @@ def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_p
     try:
         router = _router(procs, net["router"])
         plant, plant_log = _plant(procs, net, tmp_path, *MODE)
-        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", "8", *MODE))
+        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", f"{RESTART_FLIGHT_S:g}", *MODE))
         _wait_for_line(plant, plant_log, "flight started", PLANT_STARTUP_TIMEOUT_S)
         time.sleep(3.0)
         down = time.monotonic()
@@ -165,13 +171,13 @@ def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_p
     back = [t for t, text in events if text.startswith("Zenoh: plant present again")]
     assert len(gone) == 1 and len(back) == 1 and gone[0] <= back[0], events
     log = FlightLog.load_npz(tmp_path / "gcs.npz")
-    after = tracking_errors(log, back[0] + 1.0, 8.0)
+    after = tracking_errors(log, back[0] + 1.0, RESTART_FLIGHT_S)
     timeouts = [v["setpoint_timeouts"] for v in stats["vehicles"]]
     print(f"\nrouter restart: {stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; "
           f"plant's token gone at flight time {gone[0]:.3f} s, back at {back[0]:.3f} s (lockstep: the plant held "
           f"its clock meanwhile); events {[text for _, text in events]}; lockstep timeouts "
           f"{stats['lockstep_timeouts']}, vehicle setpoint timeouts {timeouts}; error after "
-          f"[{back[0] + 1.0:.1f}, 8] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, max "
+          f"[{back[0] + 1.0:.1f}, {RESTART_FLIGHT_S:g}] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, max "
           f"{after.payload_position_max_m * 1e3:.2f} mm; test {elapsed:.1f} s")
     assert summary["outcome"] == "landed" and stats["outcome"] == "landed"
     assert summary["input_counters"]["zenoh_presence_losses"] == 1

@@ -285,9 +285,15 @@ class FirmwareFleet(Fleet):
         rows = [r for r in range(len(self.autopilots)) if r not in self.dead]
         for row in rows:
             i = self.autopilots[row].index
-            self._send(row, int(self.base_us[row]) + int(round(t * 1e6)), R[i], gyro[i], accel[i], pos[i], vel[i])
+            try:
+                self._send(row, int(self.base_us[row]) + int(round(t * 1e6)), R[i], gyro[i], accel[i], pos[i], vel[i])
+            except ConnectionError as exc:
+                # An instance that died between two checks of its process: its socket says so first
+                # (a broken pipe), and it is reported as check_alive would, not raised out of the plant.
+                self._declare_dead(row, f"vehicle {self.autopilots[row].system_id}: {self.kind}: {exc}")
         for row in rows:
-            self._receive_outputs(row)
+            if row not in self.dead:
+                self._receive_outputs(row)
 
     def _receive_outputs(self, row: int) -> None:
         try:
