@@ -365,6 +365,9 @@ class FlightLoop:
         self.attitude_lead_s = config.system.controller_gains.attitude_lead_scale * np.array(
             [self.autopilots[v].attitude_lead_s if v in self.autopilots else (0.0,) * 3 for v in self.ids])
         self.leading = bool(self.attitude_lead_s.any())
+        if self.leading:  # the autopilots' set-up logged 1/P; this is what is sent, the system's scale applied
+            log.info("attitude lead (s, roll/pitch/yaw) per vehicle: %s", {v: [round(float(x), 4) for x in lead] for v, lead
+                                                                          in zip(self.ids, self.attitude_lead_s)})
         gains = config.system.controller_gains
         self.integral = PositionIntegral(gains.k_x0, gains.k_i0)  # off (k_i0 = 0) unless the system asks
         self.period = 1.0 / config.control_rate_hz
