@@ -127,3 +127,14 @@ def pump(links: VehicleLinks, seconds: float) -> None:
     while time.monotonic() < end:
         links.service()
         time.sleep(0.002)
+
+
+def pump_until(links: VehicleLinks, condition, timeout_s: float = 5.0):
+    """Service the links until ``condition()`` is true (returns its value); AssertionError after
+    ``timeout_s``. An event to wait on, not a sleep that a stall of this machine outlasts."""
+    end = time.monotonic() + timeout_s
+    while not (value := condition()):
+        assert time.monotonic() < end, f"not within {timeout_s} s: {getattr(condition, '__doc__', condition)}"
+        links.service()
+        time.sleep(0.002)
+    return value

@@ -20,7 +20,7 @@ from protocol import zenoh_link
 from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
 from protocol.system import load_system
 
-from .sitl_helpers import connect, pump, running_plant
+from .sitl_helpers import connect, pump, pump_until, running_plant
 
 SYSTEM = load_system("lee2014")
 LEVEL = np.eye(3)
@@ -45,7 +45,7 @@ def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):
     assert summary["min_tension_n"] > 0
     assert summary["setpoints_rejected"] == 0
     assert summary["setpoints_accepted"] == summary["setpoints_sent"] > 3 * 200 * 20
-    assert summary["lockstep_timeouts"] == 0
+    assert summary["lockstep_timeouts"] == 0, summary["lockstep_timeout_at_s"]
     for name in ("summary.json", "states.npz", "telemetry.tlog", "fig3_errors.png", "fig2_views.png"):
         assert (out / name).stat().st_size > 0, name
     states = np.load(out / "states.npz")
@@ -288,8 +288,14 @@ def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
         # ArduCopter streams nothing unasked; PX4 its normal link's ATTITUDE_QUATERNION at 10 Hz; ideal at 200 Hz.
         assert beats[1].attitude is not None and beats[3].attitude is not None and beats[2].attitude is None
         assert links.command(2, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) == mavlink.MAV_RESULT_ACCEPTED
-        # PX4: the receiver's ACCEPTED at once, then the commander's answer: main mode 20 does not exist
-        assert links.command(3, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        # PX4: the receiver's ACCEPTED at once, then the commander's answer: main mode 20 does not exist.
+        # The two may arrive in one read or two, so wait for the second rather than take whichever came.
+        assert links.command(3, mavlink.MAV_CMD_DO_SET_MODE, 1, 20) in (
+            mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+        acks = links.vehicles[3].acks
+        commander = pump_until(links, lambda: acks[mavlink.MAV_CMD_DO_SET_MODE][0] != mavlink.MAV_RESULT_ACCEPTED
+                               and acks[mavlink.MAV_CMD_DO_SET_MODE][0])
+        assert commander == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         stats = plant.stop()
     assert [v["profile"] for v in stats["vehicles"]] == ["ideal", "ardupilot", "px4"]
     assert [v["mode"] for v in stats["vehicles"]][1] == 20
