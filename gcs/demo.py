@@ -149,6 +149,7 @@ def summarize(config: DemoConfig, result, plant_stats: dict) -> dict:
         "missed_control_periods": plant_stats.get("ticks_without_setpoint"),
         "plant_overruns": plant_stats.get("overruns"),
         "lockstep_timeouts": plant_stats.get("lockstep_timeouts"),
+        "lockstep_timeout_at_s": plant_stats.get("lockstep_timeout_at_s"),
         "slack_events": plant_stats.get("slack_events"),
         "plant_outcome": plant_stats.get("outcome"),
         "latency_breakdown_ms": latency_breakdown(result.timeline, plant_stats.get("setpoint_timeline", [])),

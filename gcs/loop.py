@@ -78,8 +78,9 @@ SLEEP_SLICE_S = 0.001
 
 
 # Against a plant in lockstep: it waits for us, so waiting longer for a late sample costs nothing and
-# keeps the run exact and deterministic (in real time a control period is all there is). 0.5 s is the
-# plant's own lockstep timeout; this machine stalls for up to ~0.25 s.
+# keeps the run exact and deterministic (in real time a control period is all there is). This machine
+# stalls for up to ~0.25 s; the plant's lockstep timeout (2 s) is longer, so a sample given up on here
+# is given up on before the plant steps without us.
 LOCKSTEP_INPUT_WAIT_S = 0.5
 # In lockstep, how long a cycle waits for a vehicle's attitude once the tick's Zenoh samples are in:
 # the plant sent it before them, so it is in the socket already unless its link dropped or delayed it.

@@ -85,7 +85,12 @@ class PlantConfig:
     zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
     zenoh_mode: str = "peer"                         # or "client": through a Zenoh router (README Deployment)
     lockstep: bool = False
-    lockstep_timeout_s: float = 0.5
+    # How long lockstep holds the clock for a setpoint before it steps without one. Four times the
+    # ground controller's own wait for a late input (gcs/loop.py LOCKSTEP_INPUT_WAIT_S), and eight
+    # times the longest stall of this shared machine seen (~0.25 s): a timeout is then the ground
+    # controller not answering, not the host taking the CPU away (at 0.5 s one flight in a few
+    # counted one in CI).
+    lockstep_timeout_s: float = 2.0
     speed: float = 1.0                               # real-time mode: simulated seconds per wall second
     setpoint_timeout_s: float = 1.0
     ground_down_m: float | None = None               # NED z of the ground; default 0.2 m below the payload's start
@@ -106,6 +111,7 @@ class PlantStats:
     ticks: int = 0
     overruns: int = 0
     lockstep_timeouts: int = 0
+    lockstep_timeout_at_s: list = field(default_factory=list)  # sim time of each timeout and what it waited for
     latency_ms: list = field(default_factory=list)
     ticks_without_setpoint: int = 0
     slack_ticks: int = 0
@@ -537,6 +543,8 @@ class PlantServer:
                 return
             if now > deadline:
                 self.stats.lockstep_timeouts += 1
+                self.stats.lockstep_timeout_at_s.append(
+                    [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
                 return
             time.sleep(0.0001)
 
@@ -728,6 +736,7 @@ class PlantServer:
             "ticks": self.stats.ticks,
             "overruns": self.stats.overruns,
             "lockstep_timeouts": self.stats.lockstep_timeouts,
+            "lockstep_timeout_at_s": self.stats.lockstep_timeout_at_s[:100],
             "ticks_without_setpoint": self.stats.ticks_without_setpoint,
             "slack_ticks": self.stats.slack_ticks,
             "inbox_overflows": self.stats.inbox_overflows,

@@ -126,7 +126,7 @@ def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused
           f"{refused_s:.1f} s (exit {second.returncode}); test {elapsed:.1f} s")
     assert summary["outcome"] == "landed" and stats["outcome"] == "landed"
     assert rms <= 5e-4, rms
-    assert stats["lockstep_timeouts"] == 0
+    assert stats["lockstep_timeouts"] == 0, stats["lockstep_timeout_at_s"]
     # The second one sent the vehicles nothing: no command refused by the plant's one-sender rule.
     assert not any(v["link_guard"]["refused"] for v in stats["vehicles"]), [v["link_guard"] for v in stats["vehicles"]]
     assert summary["input_counters"]["zenoh_presence_losses"] == 0

@@ -100,7 +100,7 @@ def test_with_signing_a_third_sockets_unsigned_forged_and_replayed_packets_are_a
     assert summary["outcome"] == "landed", summary
     assert _tracking_rms(out) <= 5e-4
     assert summary["setpoints_accepted"] == summary["setpoints_sent"], summary  # only ours, every one of ours
-    assert summary["lockstep_timeouts"] == 0
+    assert summary["lockstep_timeouts"] == 0, summary["lockstep_timeout_at_s"]
     assert _rejected(plant, "signing", "unsigned") == {kind: 250 for kind in KINDS}
     assert _rejected(plant, "signing", "bad signature") == {kind: 250 for kind in KINDS}
     assert _rejected(plant, "signing", "replayed") == {"SET_ATTITUDE_TARGET": 20}, plant["vehicles"]
