@@ -46,6 +46,7 @@ def fly(n: int, out: Path) -> dict:
     name = SYSTEMS[n]
     started = time.monotonic()
     summary = run_demo(DemoConfig(system=load_system(name), system_name=name, duration_s=DURATION_S, lockstep=True,
+                                  record_mcap=False,
                                   out=out, plots=False, progress=False, initial_position=START))
     wall = time.monotonic() - started
     plant = json.loads((out / "plant_stats.json").read_text())

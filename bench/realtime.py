@@ -68,6 +68,7 @@ def main(argv=None) -> int:
     rows = []
     for k in range(args.runs):
         s = run_demo(DemoConfig(system=system, duration_s=args.duration, out=args.out / f"run{k}", plots=False,
+                                record_mcap=False,
                                 progress=False))
         lat = s["loop_latency_ms"]
         # the control periods of the whole flight, the return to the stand and the hold included

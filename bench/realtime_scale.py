@@ -32,6 +32,7 @@ MISSED_LIMIT = 0.01  # share of the control periods
 def fly(n: int, rate_hz: float, out: Path) -> dict:
     name = SYSTEMS[n]
     s = run_demo(DemoConfig(system=load_system(name), system_name=name, duration_s=20.0, control_rate_hz=rate_hz,
+                            record_mcap=False,
                             out=out, plots=False, progress=False, initial_position=START))
     plant = json.loads((out / "plant_stats.json").read_text())
     periods = int(round((plant["flight_ended_s"] - plant["flight_started_s"]) * rate_hz)) if plant.get("flight_ended_s") else 0

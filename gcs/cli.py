@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--connect-timeout", type=float, default=15.0, help="s to wait for vehicles and states")
     fly_p.add_argument("--tlog", default=None, help="write every MAVLink packet to this tlog")
     fly_p.add_argument("--log-npz", default=None, help="write the flight log (states.npz layout) here")
+    fly_p.add_argument("--mcap", default=None, metavar="FILE",
+                       help="write the flight as an MCAP recording (every MAVLink message both ways, the payload, "
+                            "link and vehicle states; Foxglove opens it, gcs report reads it)")
     fly_p.add_argument("--summary", default=None, metavar="FILE",
                        help="write the flight's summary (errors, counters, each vehicle's TIMESYNC round trips) as JSON")
     fly_p.add_argument("--compensate", type=float, default=0.0, metavar="MS",
@@ -91,6 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--lockstep", action="store_true", help="plant advances only when setpoints arrive (deterministic)")
     demo.add_argument("--out", default=None, help="run folder (default runs/<date-time>)")
     demo.add_argument("--no-plots", action="store_true")
+    demo.add_argument("--no-recording", action="store_true", help="no run.mcap (it takes ~3 s after a 20 s flight)")
     demo.add_argument("--signing-key", default=None, metavar="FILE",
                       help="sign MAVLink both ways with this key (gcs keygen); firmware is given it by SETUP_SIGNING")
     demo.add_argument("--impair", default=None,
@@ -103,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--firmware", default=None,
                       help="real firmware in the loop (sitl-plant --firmware): ardupilot[=PATH], px4[=DIR] or "
                            "emulated, for every vehicle or one per vehicle")
+    report = sub.add_parser("report", help="summary.json and the figures again from a run's MCAP recording alone")
+    report.add_argument("run_dir", nargs="?", default=None, help="a run folder holding run.mcap")
+    report.add_argument("--mcap", default=None, metavar="FILE", help="the recording (default RUN_DIR/run.mcap)")
+    report.add_argument("--out", default=None, metavar="DIR", help="where to write (default RUN_DIR/report)")
+    report.add_argument("--no-plots", action="store_true")
     sweep = sub.add_parser("sweep", help="robustness map: the figure-eight over a grid of delay and loss")
     sweep.add_argument("--system", default="lee2014")
     sweep.add_argument("--delays", default="0,20,40,60,80,100", help="one-way delays, ms (default %(default)s)")
@@ -146,6 +155,8 @@ def main(argv=None) -> int:
         return _keygen(args.file)
     if args.command == "router":
         return _router(args)
+    if args.command == "report":
+        return _report(args)
     try:
         system = load_system(args.system if args.command != "system" else args.name)
     except (ValueError, FileNotFoundError) as exc:
@@ -212,6 +223,15 @@ def _keygen(path: str) -> int:
 
 
 def _fly(args, system) -> int:
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="gcs-fly-") as scratch:
+        # The recording is made from the tlog: a temporary one where none was asked for.
+        tlog = args.tlog or (str(Path(scratch) / "flight.tlog") if args.mcap else None)
+        return _fly_with(args, system, tlog)
+
+
+def _fly_with(args, system, tlog: str | None) -> int:
     from .loop import FlyConfig, fly
 
     result = fly(FlyConfig(
@@ -219,7 +239,7 @@ def _fly(args, system) -> int:
         bind=_address(args.bind), zenoh_connect=tuple(args.zenoh_connect or ["tcp/127.0.0.1:7447"]),
         zenoh_config_file=args.zenoh_config, zenoh_prefix=args.zenoh_prefix, zenoh_mode=args.zenoh_mode,
         connect_timeout_s=args.connect_timeout,
-        feedforward=args.feedforward, tlog_path=args.tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
+        feedforward=args.feedforward, tlog_path=tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
         arm_timeout_s=args.arm_timeout, estimate_wait_s=args.estimate_wait,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
@@ -229,6 +249,13 @@ def _fly(args, system) -> int:
         result.log.save_npz(args.log_npz)
     if args.summary:
         Path(args.summary).write_text(json.dumps(result.summary(args.duration), indent=2, default=float))
+    if args.mcap:
+        from protocol.system import system_description
+
+        from .recording import flight_metadata, write_recording
+
+        write_recording(args.mcap, tlog, result.log, system_description(args.system),
+                        flight_metadata(args.system, args.trajectory, args.duration, result.outcome))
     print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
           f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
     for vid, clock in result.clocks.items():
@@ -237,6 +264,26 @@ def _fly(args, system) -> int:
                                     f"max {rt['max']:.1f} ms ({clock['timesync_replies']} answers)"
                                     if rt else "no TIMESYNC answers (timed by arrival)"))
     return 0 if result.outcome == "landed" else 1
+
+
+def _report(args) -> int:
+    from .recording import RECORDING_NAME
+    from .report import RecordingError, format_report, write_report
+
+    if args.run_dir is None and args.mcap is None:
+        print("gcs report: give a run folder or --mcap FILE", file=sys.stderr)
+        return 2
+    recording = Path(args.mcap) if args.mcap else Path(args.run_dir) / RECORDING_NAME
+    out = Path(args.out) if args.out else (Path(args.run_dir) if args.run_dir else recording.parent) / "report"
+    try:
+        summary = write_report(recording, out, plots=not args.no_plots)
+    except (RecordingError, FileNotFoundError) as exc:
+        print(f"gcs report: {exc}", file=sys.stderr)
+        return 2
+    print(f"{recording}: system {summary['system']}, {summary['duration_s']:g} s of trajectory")
+    print(format_report(summary))
+    print(f"report: {out}/ (summary.json{', fig3_errors.png, fig2_views.png' if not args.no_plots else ''})")
+    return 0
 
 
 def _input_waits(args) -> dict:
@@ -309,9 +356,11 @@ def _demo(args, system) -> int:
                                   initial_position=args.initial_position, signing_key_file=args.signing_key,
                                   plant_args=(*(("--autopilot", args.autopilot) if args.autopilot else ()),
                                               *(("--firmware", args.firmware) if args.firmware else ())),
-                                  compensate_s=None if args.compensate is None else args.compensate / 1e3))
+                                  compensate_s=None if args.compensate is None else args.compensate / 1e3,
+                                  record_mcap=not args.no_recording))
     print(format_summary(summary))
-    print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', figures' if not args.no_plots else ''})")
+    print(f"run folder: {out}/ (summary.json, states.npz, telemetry.tlog{', run.mcap' if not args.no_recording else ''}"
+          f"{', figures' if not args.no_plots else ''})")
     return 0 if summary["outcome"] == "landed" else 1
 
 

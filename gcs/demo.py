@@ -3,7 +3,8 @@
 The run folder holds ``summary.json`` (tracking errors over the last 10 s of the
 trajectory, setpoint counts, loop latency), ``states.npz`` (the ground
 station's view of the flight), ``telemetry.tlog`` (every MAVLink packet both
-ways) and the figures of the paper's Fig. 2 and Fig. 3.
+ways), ``run.mcap`` (both of those as one MCAP recording, :mod:`.recording`) and the figures of
+the paper's Fig. 2 and Fig. 3.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol.system import System
+from protocol.system import System, system_description
 
 from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig, GroundStation
 
@@ -42,6 +43,7 @@ class DemoConfig:
     compensate_s: float | None = None  # known delay to predict over; None: the impairment's mean delays
     trajectory: str = "figure8"    # or "hover": 0.5 m above the stand (gcs fly --trajectory)
     signing_key_file: str | None = None  # sign both ways with this key; real firmware is given it (SETUP_SIGNING)
+    record_mcap: bool = True       # write run.mcap after the flight (about 3 s for a 20 s flight of three)
 
 
 def run_demo(config: DemoConfig) -> dict:
@@ -90,6 +92,11 @@ def run_demo(config: DemoConfig) -> dict:
     plant_stats = json.loads(stats_file.read_text()) if stats_file.exists() else {}
     summary = summarize(config, result, plant_stats)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if config.record_mcap:
+        from .recording import RECORDING_NAME, flight_metadata, write_recording
+
+        write_recording(out / RECORDING_NAME, out / "telemetry.tlog", result.log, system_description(config.system_name),
+                        flight_metadata(config.system_name, config.trajectory, config.duration_s, summary["outcome"]))
     if result.log is not None:
         result.log.save_npz(out / "states.npz")
         if config.plots:

@@ -39,7 +39,7 @@ from protocol.system import System, allocation_rank, normalized_from_thrust
 from .claim import VehicleClaim
 from .clocks import ReferenceClock
 from .control import ControlError, Controller
-from .metrics import FlightLog, tracking_errors
+from .metrics import FlightLog, final_window_errors
 from .inputs import InputHealth, links_from_vehicles, reference_now
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict
@@ -162,8 +162,8 @@ class FlightResult:
         of the trajectory (when it was flown to its end), counters, timings and each vehicle's clock
         and TIMESYNC round trips. ``gcs fly --summary`` writes it; ``gcs demo`` adds the plant's."""
         summary = {"outcome": self.outcome, "duration_s": duration_s}
-        if self.log is not None and self.log.t[-1] >= duration_s - 1e-6:
-            summary.update(tracking_errors(self.log, max(0.0, duration_s - 10.0), duration_s).as_dict())
+        if self.log is not None:
+            summary.update(final_window_errors(self.log, duration_s))
         summary.update({
             "setpoints_sent": self.setpoints_sent,
             "control_cycles": self.cycles,
@@ -861,7 +861,7 @@ class FlightLoop:
             at_t = tracked if t_ref == t else self.trajectory.at(t)  # log against the reference of the state's own time
             self.rows.append(dict(t=t, x0=measured.x0, x0_des=at_t.position, R0=measured.R0, R0_des=at_t.attitude,
                                   q=measured.q, q_des=cmd.q_d, R=measured.R, R_des=cmd.attitude, thrust=cmd.thrust,
-                                  moment=None, tension=link_sample.tension))
+                                  moment=None, tension=link_sample.tension, wall_time=time.time()))
         if cfg.progress and t >= self.next_progress:
             self.next_progress = t + 1.0
             err = np.linalg.norm(payload.x0 - self.trajectory.at(t).position)

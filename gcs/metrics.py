@@ -31,6 +31,7 @@ class FlightLog:
     thrust: np.ndarray
     moment: np.ndarray | None  # None where the logger cannot know it (a ground station)
     tension: np.ndarray
+    wall_time: np.ndarray | None = None  # (K,) s since 1970 on the ground controller's clock (the recording's stamps)
 
     def save_npz(self, path: str | Path) -> None:
         np.savez_compressed(path, **{f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None})
@@ -42,7 +43,7 @@ class FlightLog:
 
     @classmethod
     def from_rows(cls, rows: list[dict]) -> "FlightLog":
-        return cls(**{f.name: None if rows[0][f.name] is None else np.array([r[f.name] for r in rows]) for f in fields(cls)})
+        return cls(**{f.name: None if rows[0].get(f.name) is None else np.array([r[f.name] for r in rows]) for f in fields(cls)})
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +71,17 @@ class TrackingErrors:
 
     def as_dict(self) -> dict:
         return asdict(self)
+
+
+FINAL_WINDOW_S = 10.0  # the summary judges a flight over its trajectory's last 10 s (the paper's Fig. 3 spans 10 s)
+
+
+def final_window_errors(log: FlightLog, duration_s: float) -> dict:
+    """The tracking errors over the trajectory's last FINAL_WINDOW_S, as a dict, when the log reaches
+    its end; empty otherwise (a flight cut short is not judged on part of a window)."""
+    if log.t[-1] < duration_s - 1e-6:
+        return {}
+    return tracking_errors(log, max(0.0, duration_s - FINAL_WINDOW_S), duration_s).as_dict()
 
 
 def tracking_errors(log: FlightLog, start_s: float, end_s: float | None = None) -> TrackingErrors:

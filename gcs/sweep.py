@@ -43,6 +43,7 @@ def _cell(args) -> dict:
     out = Path(config.out) / "cells" / f"d{delay_ms}_l{loss_pct}_{'comp' if compensate else 'nocomp'}"
     try:
         summary = run_demo(DemoConfig(system=system, system_name=config.system_name, duration_s=config.duration_s,
+                                      record_mcap=False,
                                       lockstep=True, out=out, plots=False, progress=False, impair=spec,
                                       initial_position=config.initial_position, compensate_s=None if compensate else 0.0))
     except Exception as exc:  # a cell that cannot run is recorded, not fatal to the sweep

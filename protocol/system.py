@@ -418,6 +418,12 @@ def load_system(name_or_path: str | Path) -> System:
     return system_from_dict(doc, source)
 
 
+def system_description(name_or_path: str | Path) -> str:
+    """The TOML text of a packaged system or a file, as :func:`load_system` reads it (for a recording
+    to carry the description it was flown with)."""
+    return _read_description(name_or_path)[0]
+
+
 def packaged_systems() -> list[str]:
     """Names of the systems shipped with the package."""
     files = resources.files("protocol.systems")

@@ -18,6 +18,7 @@ START = (0.0, 4.2, -0.5)  # the figure-eight's own start, at rest
 def test_lee2014_ardupilot_flies_the_figure_eight_within_a_centimetre_and_lands_disarmed(tmp_path):
     out = tmp_path / "ardupilot"
     summary = run_demo(DemoConfig(system=load_system("lee2014_ardupilot"), system_name="lee2014_ardupilot",
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   duration_s=20.0, lockstep=True, out=out,
                                   plots=False, progress=False, initial_position=START))
     assert summary["outcome"] == "landed", summary["outcome"]
@@ -34,6 +35,7 @@ def test_lee2014_ardupilot_flies_the_figure_eight_within_a_centimetre_and_lands_
 def _figure_eight(tmp_path, name, system, system_name, plant_args=()):
     out = tmp_path / name
     summary = run_demo(DemoConfig(system=system, system_name=system_name, duration_s=20.0, lockstep=True, out=out,
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   plots=False, progress=False, initial_position=START, plant_args=plant_args))
     log = FlightLog.load_npz(out / "states.npz")
     return summary, log, tracking_errors(log, 10.0, 20.0)

@@ -80,6 +80,7 @@ def test_impairment_is_reproducible_by_seed():
 def _fly(tmp_path, name, duration, impair, **kw):
     out = tmp_path / name
     summary = run_demo(DemoConfig(system=SYSTEM, duration_s=duration, lockstep=True, out=out, plots=False,
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   progress=False, impair=impair, initial_position=START, **kw))
     return summary, FlightLog.load_npz(out / "states.npz")
 

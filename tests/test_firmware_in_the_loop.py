@@ -129,6 +129,7 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     cycles, 3 lockstep timeouts (the firmwares' clocks map 1-9 ms ahead of the plant's ticks:
     gcs.clocks.VehicleClock.observe_held_tick); about 2 min here."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_ardupilot"), system_name="lee2014_ardupilot",
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   duration_s=20.0, lockstep=True, out=tmp_path, plots=False, progress=False,
                                   plant_args=("--firmware", "ardupilot"), initial_position=(0.0, 4.2, -0.5)))
     plant = json.loads((tmp_path / "plant_stats.json").read_text())
@@ -153,6 +154,7 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     Measured with lee2014_px4's attitude lead at 0.95 / MC_*_P: 2.26 and 2.85 cm RMS over [10, 20] s
     (4.43 and 4.85 cm at the full 1 / P), no dead reckoning, 5-7 lockstep timeouts; about a minute."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=20.0,
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   lockstep=True, out=tmp_path, plots=False, progress=False,
                                   plant_args=("--firmware", "px4"), initial_position=(0.0, 4.2, -0.5)))
     plant = json.loads((tmp_path / "plant_stats.json").read_text())

@@ -112,6 +112,7 @@ def test_100000_fuzzed_datagrams_at_both_processes_during_a_flight(tmp_path):
     hostile = Hostile(out, attack)
     hostile.start()
     summary = run_demo(DemoConfig(system=load_system("lee2014"), duration_s=12.0, lockstep=True, out=out, plots=False,
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   progress=False, initial_position=START))
     hostile.finish()
     plant = json.loads((out / "plant_stats.json").read_text())

@@ -108,6 +108,7 @@ def test_many_vehicles_fly_the_figure_eight_in_lockstep(tmp_path, n, layout):
         plant_args = ("--vehicle-ports", ",".join(map(str, ports)))  # after the demo's own: this one counts
     start = time.monotonic()
     summary = run_demo(DemoConfig(system=system, system_name=name, duration_s=20.0, lockstep=True, out=tmp_path,
+                                  record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   plots=False, progress=False, plant_args=plant_args))
     wall = time.monotonic() - start
     states = np.load(tmp_path / "states.npz")

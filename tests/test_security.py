@@ -41,6 +41,7 @@ DOCS_ZENOH = Path(__file__).resolve().parent.parent / "docs" / "zenoh"
 
 def _fly(out, duration_s, **kw):
     return run_demo(DemoConfig(system=SYSTEM, duration_s=duration_s, lockstep=True, out=out, plots=False,
+                               record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                progress=False, initial_position=START, **kw))
 
 

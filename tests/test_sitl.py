@@ -16,6 +16,7 @@ import zenoh
 
 from gcs.demo import DemoConfig, run_demo
 from gcs.loop import ConnectionTimeout, FlyConfig, fly
+from gcs.report import read_recording, summarize_recording
 from protocol import zenoh_link
 from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
 from protocol.system import load_system
@@ -84,6 +85,7 @@ def test_lockstep_runs_are_deterministic_whatever_the_vehicles_clocks(tmp_path):
     for k, seed in enumerate((0, 5)):
         out = tmp_path / f"run{k}"
         run_demo(DemoConfig(system=SYSTEM, duration_s=3.0, lockstep=True, out=out, plots=False, progress=False,
+                            record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                             plant_args=("--clock-seed", str(seed))))
         runs.append(np.load(out / "states.npz"))
         stamps = _attitude_stamps(out / "telemetry.tlog")
@@ -308,7 +310,7 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
     with running_plant(tmp_path) as plant:
         fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{plant.gcs_port}",
                    "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "figure8", "--duration", "60", "-q",
-                   "--summary", str(tmp_path / "fly.json")]
+                   "--summary", str(tmp_path / "fly.json"), "--mcap", str(tmp_path / "fly.mcap")]
         # Started as a shell starts a background job (`gcs fly ... &`, nohup, a CI runner): SIGINT
         # ignored. Ctrl-C must land the vehicles all the same (gcs.cli.take_sigint).
         proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -343,3 +345,8 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
         clock = summary["vehicle_clocks"][vid]
         assert clock["timesync_replies"] >= 10 and 0 < clock["round_trip_ms"]["p50"] < 50, clock
         assert f"vehicle {vid}: TIMESYNC round trip p50" in out, out
+    # --mcap with no --tlog: the recording from a tlog of its own (gone with its temporary folder)
+    recording = read_recording(tmp_path / "fly.mcap")
+    assert recording.flight["outcome"] == "landed" and len(recording.log.t) > 3 * 200
+    assert summarize_recording(recording)["setpoints_sent"] == summary["setpoints_sent"]
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".tlog") == []
