@@ -52,7 +52,7 @@ class Profile:
 
 PROFILES = (
     # The ideal floor is issue 11's "0.13 mm unchanged": the lockstep result before the profiles
-    # (README, "Results over the wire": 0.131 mm), held to the two digits the issue gives.
+    # (README "Results" and docs/performance.md: 0.131 mm), held to the two digits the issue gives.
     Profile("ideal", "lee2014", floor_m=0.135e-3, goal_m=None, floor_text="0.13 mm (unchanged)"),
     Profile("ardupilot", "lee2014_ardupilot", floor_m=0.01, goal_m=3e-3),
     Profile("px4", "lee2014_px4", floor_m=0.05, goal_m=3e-3),
@@ -85,6 +85,7 @@ def fly(p: Profile, out: Path, gains_of: str | None = None, duration_s: float = 
     plant_args = ("--autopilot", ",".join(p.autopilots)) if p.autopilots else ()
     started = time.monotonic()
     summary = run_demo(DemoConfig(system=ground_system(p, gains_of), system_name=p.system_name,
+                                  record_mcap=False,
                                   duration_s=duration_s, lockstep=True, out=out, plots=False,
                                   progress=progress, initial_position=START, plant_args=plant_args))
     wall_s = time.monotonic() - started

@@ -19,7 +19,7 @@ The sequence, for every vehicle, each step confirmed before the next:
 Any error stops the set-up with no vehicle armed. At the end of a flight :func:`disarm_all` asks
 first; a vehicle that refuses because it does not think it has landed (the payload hangs under it
 over the stand, and neither land detector can see that) is disarmed by force: the policy is
-README's "Landing".
+README's "Faults" (Landing), in detail docs/faults.md.
 """
 
 from __future__ import annotations

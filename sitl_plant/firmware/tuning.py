@@ -2,7 +2,7 @@
 
 ArduCopter's and PX4's default gains are tuned for their SITL vehicles, and their hover
 thrust for a vehicle alone. For the paper's vehicle carrying its share of the payload the
-plant writes, per vehicle (README "Real firmware in the loop" lists every line):
+plant writes, per vehicle (docs/firmware_in_the_loop.md "The parameters" lists every line):
 
 * the frame (rotor geometry, spin directions, thrust curve, ESC range) from its airframe;
 * the hover thrust from its share of the payload's weight, hanging at rest (:func:`hover_shares`);
