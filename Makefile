@@ -1,5 +1,7 @@
 # Every target builds .venv (and reinstalls) when it is missing or pyproject.toml changed: the
-# package and its plots for the demo and the bench (691 MB), the test tools on top for make test.
+# package and its plots for the demo and the bench, the test tools on top for make test.
+# --no-compile: pip would byte-compile every module of every package at install (144 MB, most of it
+# pymavlink's dialects that nothing here imports); Python compiles what is imported, once, instead.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
@@ -11,15 +13,15 @@ TEST_STAMP := $(VENV)/.installed-test
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[plots]'
+	$(PY) -m pip install --quiet --no-compile -e '.[plots]'
 	touch $(STAMP)
 
 # MAVProxy (one test runs it as a third-party ground station) without its declared dependencies:
 # vtk (565 MB) and opencv (290 MB) are for its map and GUI modules, which the test never loads; the
 # "test" extra holds what its console mode imports.
 $(TEST_STAMP): $(STAMP)
-	$(PY) -m pip install --quiet -e '.[test]'
-	$(PY) -m pip install --quiet --no-deps 'MAVProxy>=1.8'
+	$(PY) -m pip install --quiet --no-compile -e '.[test]'
+	$(PY) -m pip install --quiet --no-compile --no-deps 'MAVProxy>=1.8'
 	touch $(TEST_STAMP)
 
 test: $(TEST_STAMP)
