@@ -40,8 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ground", type=float, default=None, help="NED z of the ground plane, m (default 0.2 below the start)")
     p.add_argument("--setpoint-timeout", type=float, default=1.0, help="s without a valid setpoint before the failsafe")
     p.add_argument("--lockstep", action="store_true", help="advance one control period per set of setpoints")
-    p.add_argument("--lockstep-timeout", type=float, default=2.0,
-                   help="s to wait for setpoints in lockstep before stepping without them (default 2)")
+    p.add_argument("--lockstep-timeout", type=float, default=None,
+                   help="s to wait for setpoints in lockstep before stepping without them "
+                        "(default 0.5 with --impair or --firmware, 2 otherwise)")
     p.add_argument("--speed", type=float, default=1.0, help="real-time factor without --lockstep (default 1)")
     p.add_argument("--vehicle-host", default="127.0.0.1",
                    help="address the vehicles' UDP sockets bind (default %(default)s; 0.0.0.0 or this host's address "

@@ -17,29 +17,27 @@ vehicle's setpoint for that period has arrived, or after a timeout.
 A flight ends as a crash when the payload centre or a vehicle reaches the ground
 plane, or as a landing when every vehicle is disarmed with the payload back near
 its stand and slow; either way the state is then frozen and reported.
+
+Here: the server, its main loop, the physics step and the telemetry tick. Its options and
+counters are :mod:`.plant_config`; receiving, handling and sending :mod:`.message_routing`;
+lockstep :mod:`.lockstep`; the report :mod:`.plant_report`.
 """
 
 from __future__ import annotations
 
-import heapq
 import itertools
-import json
 import logging
 import queue
-import select
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
-from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, DEFAULT_GCS_PORT, UdpEndpoint, mavlink, statustext
+from protocol.mavlink_link import AUTOPILOT_COMPONENT_ID, UdpEndpoint, mavlink, statustext
 from protocol.mavlink_signing import AUTOPILOT_START_AHEAD_S, Signing, key_id, load_key, timestamp_store_for
-from protocol.state import SystemState, resting_state, vehicle_positions, vehicle_velocities
-from protocol.system import System
+from protocol.state import resting_state, vehicle_positions, vehicle_velocities
 from protocol import impairment, zenoh_link
 
 from .autopilots import make_fleets
@@ -50,81 +48,19 @@ from .autopilots.base import (
 from .clock import vehicle_clocks
 from .firmware.fleets import FLEETS as FIRMWARE_FLEETS, FirmwareFailed, FirmwareFleet, sensor_frame
 from .integrator import CompiledPlant
-from .link_guard import DEFAULT_GCS_SYSTEM_ID, LinkGuard
+from .link_guard import LinkGuard
+from .lockstep import Lockstep, lockstep_timeout_for
+from .message_routing import MessageRouting
+from .plant_config import PlantConfig, PlantStats
+from .plant_report import PlantReport
 
 log = logging.getLogger("sitl_plant")
 
-# Lockstep: how long to wait for the rest of a tick's setpoints once the first is in. The ground
-# controller sends them back to back, but a loaded machine can deschedule it in between for a
-# long while (stalls of 0.1-0.25 s are seen here); a late one would act a step later and the run
-# would not repeat. Only vehicles answered the tick before are waited for, so a vehicle the
-# ground controller stops answering costs this once, not every tick.
-LOCKSTEP_STRAGGLER_S = 0.3
-# Bounded work under a flood of datagrams (ours are a dozen per tick): the receiving thread reads at
-# most RECEIVE_BURST from a socket before the next, queues at most INBOX_LIMIT, and the main loop
-# handles at most INBOX_PER_CALL between two physics steps.
-RECEIVE_BURST = 64
-INBOX_LIMIT = 4096
-INBOX_PER_CALL = 64
 
+class PlantServer(MessageRouting, Lockstep, PlantReport):
+    """The plant: the vehicles, the physics, the ticks; its traffic (:mod:`.message_routing`), lockstep
+    (:mod:`.lockstep`) and report (:mod:`.plant_report`) are concerns of their own, mixed in."""
 
-@dataclass
-class PlantConfig:
-    """Options of ``sitl-plant`` (defaults documented in README.md)."""
-
-    system: System
-    initial_state: SystemState | None = None        # default: the paper's x0 = [1, 4.8, 0], at rest, links vertical
-    physics_rate_hz: float = 1000.0
-    telemetry_rate_hz: float = 200.0
-    gcs_address: tuple = ("127.0.0.1", DEFAULT_GCS_PORT)
-    vehicle_ports: tuple | None = None              # default: 14560 + 10 (i - 1) per vehicle; 0 = any free port
-    bind_host: str = "127.0.0.1"
-    zenoh_listen: tuple = (zenoh_link.DEFAULT_ENDPOINT,)
-    zenoh_connect: tuple = ()
-    zenoh_config_file: str | None = None
-    zenoh_prefix: str = zenoh_link.DEFAULT_PREFIX
-    zenoh_mode: str = "peer"                         # or "client": through a Zenoh router (README Deployment)
-    lockstep: bool = False
-    # How long lockstep holds the clock for a setpoint before it steps without one. Four times the
-    # ground controller's own wait for a late input (gcs/loop.py LOCKSTEP_INPUT_WAIT_S), and eight
-    # times the longest stall of this shared machine seen (~0.25 s): a timeout is then the ground
-    # controller not answering, not the host taking the CPU away (at 0.5 s one flight in a few
-    # counted one in CI).
-    lockstep_timeout_s: float = 2.0
-    speed: float = 1.0                               # real-time mode: simulated seconds per wall second
-    setpoint_timeout_s: float = 1.0
-    ground_down_m: float | None = None               # NED z of the ground; default 0.2 m below the payload's start
-    stand_radius_m: float = 0.1                      # a disarmed payload this close to its start has landed
-    stats_file: str | None = None
-    duration_s: float | None = None                  # stop after this much simulated time (None: until signalled)
-    impair: str | None = None                        # link impairment spec (protocol.impairment), in simulated time
-    clock_seed: int = 0                              # the vehicles' boot clock offsets and drifts (see .clock)
-    firmware: tuple = ()                             # per vehicle: a firmware.FirmwareSpec (real firmware) or None
-    firmware_dir: str | None = None                  # keep the firmwares' working directories and logs here
-    signing_key_file: str | None = None              # MAVLink 2 signing key (protocol.mavlink_signing); None: $PAYLOAD_SITL_SIGNING_KEY or none
-    gcs_system_id: int = DEFAULT_GCS_SYSTEM_ID       # whose commands the vehicles take (MAV_GCS_SYSID)
-    enforce_gcs_system_id: bool = True               # MAV_OPTIONS bit 0: drop every other sender's (link_guard)
-
-
-@dataclass
-class PlantStats:
-    ticks: int = 0
-    overruns: int = 0
-    lockstep_timeouts: int = 0
-    lockstep_timeout_at_s: list = field(default_factory=list)  # sim time of each timeout and what it waited for
-    latency_ms: list = field(default_factory=list)
-    ticks_without_setpoint: int = 0
-    slack_ticks: int = 0
-    outcome: str = "running"
-    flight_started_s: float | None = None
-    flight_ended_s: float | None = None
-    flight_wall_s: float | None = None  # wall-clock seconds from the flight's start to its end (lockstep throughput)
-    release_thrust_ratio: float | None = None  # the vehicles' summed thrust over the system's weight when the stand let go
-    inbox_overflows: int = 0  # datagrams dropped because INBOX_LIMIT were already waiting (a flood)
-    handler_errors: dict = field(default_factory=dict)  # "TYPE: Exception" -> messages an autopilot failed on
-
-
-class PlantServer:
     def __init__(self, config: PlantConfig):
         self.config = config
         self.system = s = config.system
@@ -213,6 +149,7 @@ class PlantServer:
                          for i, v in enumerate(ids)] if active else None
         self._downlinks = [impairment.ImpairedLink(plan.link(v, "down"), plan.seed, 2 * i + 1) for i, v in enumerate(ids)] if active else None
         self._zenoh_impaired = impairment.ImpairedLink(plan.zenoh, plan.seed, 10_000) if active else None
+        self.lockstep_timeout_s = lockstep_timeout_for(config.lockstep_timeout_s, active, bool(self.firmware_fleets))
         self._outgoing: list = []  # heap: (release sim time, order, kind, vehicle, data, address)
         self._incoming: list = []  # heap: (release sim time, order, vehicle, ReceivedMessage)
         self._order = itertools.count()
@@ -280,197 +217,6 @@ class PlantServer:
             self._write_stats()
         return self.stats
 
-    # -- receiving -------------------------------------------------------------------
-
-    def _receive_loop(self):
-        """Timestamp datagrams as they arrive; the main loop handles them between physics steps."""
-        socks = {e.sock: (i, False) for i, e in enumerate(self.endpoints)}
-        for fleet in self.firmware_fleets:  # and what the firmwares send, to pass on
-            socks.update({sock: (i, True) for sock, i in fleet.telemetry_sockets()})
-        while not self._stop.is_set():
-            try:
-                ready, _, _ = select.select(list(socks), [], [], 0.05)
-            except (OSError, ValueError):
-                return
-            for sock in ready:
-                i, from_firmware = socks[sock]
-                for _ in range(RECEIVE_BURST):  # then the next socket: a flood on one cannot starve the others
-                    try:
-                        data, address = sock.recvfrom(65536)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        break
-                    item = (i, data, address, time.monotonic_ns(), from_firmware)
-                    if from_firmware or address == self.vehicles[i].gcs_address:
-                        self._inbox_trusted.put(item)
-                    elif self._inbox.qsize() >= INBOX_LIMIT:
-                        self.stats.inbox_overflows += 1  # a flood: dropped here, not queued without end
-                    else:
-                        self._inbox.put(item)
-
-    def _process_inbox(self):
-        """What arrived, up to INBOX_PER_CALL datagrams (called every physics step, and while lockstep
-        waits), the ground stations' and firmwares' first: the physics goes on under a flood from
-        elsewhere, which waits in the inbox or is dropped."""
-        for _ in range(INBOX_PER_CALL):
-            try:
-                i, data, address, arrival_ns, from_firmware = self._inbox_trusted.get_nowait()
-            except queue.Empty:
-                try:
-                    i, data, address, arrival_ns, from_firmware = self._inbox.get_nowait()
-                except queue.Empty:
-                    return
-            if from_firmware:
-                self._relay_from_firmware(i, data, address)
-                continue
-            guard = self.guards[i]
-            for rx in self.endpoints[i].decode(data, address, arrival_ns):
-                if guard is not None and not guard.admit(rx):
-                    continue
-                if rx.message.get_type() == "SET_ATTITUDE_TARGET":
-                    stamp = self._answered_tick(i, rx.message)
-                    self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
-                    self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
-                if self._uplinks is None:
-                    self._handle(i, rx)
-                    continue
-                link = self._uplinks[i][0 if rx.message.get_type() == "SET_ATTITUDE_TARGET" else 1]
-                for release, item in link.offer(rx, self.sim_time, self._flight_time()):
-                    if release <= self.sim_time + 1e-12:
-                        self._handle(i, item)
-                    else:
-                        heapq.heappush(self._incoming, (release, next(self._order), i, item))
-
-    def _relay_from_firmware(self, i, data, address):
-        """A firmware vehicle's datagram: noted (its HEARTBEAT), passed on from the vehicle's socket."""
-        vehicle = self.vehicles[i]
-        self._fleet_of(i).note_source(i, address)
-        vehicle.from_firmware(data)
-        self._send(i, data, vehicle.gcs_address or self.config.gcs_address)
-
-    def _fleet_of(self, i):
-        return next(f for f in self.firmware_fleets if i in f.indices)
-
-    def _answered_tick(self, i, msg) -> int:
-        """The tick whose state a setpoint answers: by its stamp, on the vehicle's clock; for a firmware
-        vehicle, the newest state sent (a ground station cannot be expected to know which of the
-        firmware's own messages came from which plant tick)."""
-        if self._is_firmware(i):
-            return self._released_tick
-        return self._state_tick_ms(i, int(msg.time_boot_ms))
-
-    def _is_firmware(self, i) -> bool:
-        return getattr(self.vehicles[i], "to_firmware", None) is not None
-
-    def _handle(self, i, rx):
-        vehicle = self.vehicles[i]
-        msg = rx.message
-        if not vehicle.addressed_to_us(msg):
-            return  # for another vehicle or component: each autopilot has its own rules
-        guard = self.guards[i]
-        if guard is None or guard.may_redirect_telemetry(rx):
-            vehicle.gcs_address = rx.address
-        before, armed_before = vehicle.accepted, vehicle.armed
-        try:
-            vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, self.endpoints[i].pack(m), a))
-        except Exception as exc:  # a message no rule foresaw: counted and dropped, never the end of the loop
-            self._handler_error(vehicle, msg, exc)
-            return
-        if guard is not None:
-            guard.handled(rx, armed_before, vehicle.armed)
-        if vehicle.accepted > before:
-            self._record_latency(vehicle, rx.arrival_ns)
-
-    def _handler_error(self, vehicle, msg, exc: Exception) -> None:
-        key = f"{msg.get_type()}: {type(exc).__name__}"
-        if key not in self.stats.handler_errors:
-            log.error("vehicle %d: %s from %d/%d raised %r; dropped (and every such message from now on, counted)",
-                      vehicle.system_id, msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(), exc)
-        self.stats.handler_errors[key] = self.stats.handler_errors.get(key, 0) + 1
-
-    def _flight_time(self) -> float | None:
-        return None if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
-
-    def _send(self, i, data: bytes, address, state_tick_ms: int | None = None) -> None:
-        """A MAVLink packet from vehicle i, through its downlink impairment.
-
-        ``state_tick_ms``: the packet carries the state of that tick (ATTITUDE_QUATERNION),
-        which in lockstep the ground controller is then waited for to answer.
-        """
-        if self._downlinks is None:
-            self._release_mavlink(i, data, address, state_tick_ms)
-            return
-        for release, item in self._downlinks[i].offer(data, self.sim_time, self._flight_time()):
-            if release <= self.sim_time + 1e-12:
-                self._release_mavlink(i, item, address, state_tick_ms)
-            else:
-                heapq.heappush(self._outgoing, (release, next(self._order), "mavlink", (i, state_tick_ms), item, address))
-
-    def _release_mavlink(self, i, data, address, state_tick_ms):
-        self.endpoints[i].send_raw(data, address)
-        # A vehicle's state alone is answered only while no payload sample is on its way (a Zenoh gap):
-        # otherwise the ground controller rightly waits for that sample, and so would we.
-        if state_tick_ms is not None and not any(entry[2] == "payload" for entry in self._outgoing):
-            self._awaiting_tick = max(self._awaiting_tick or -1, state_tick_ms)
-
-    def _put(self, samples: tuple, tick_ms: int) -> None:
-        """This tick's (payload, links, Zenoh timestamp) samples, through the Zenoh impairment.
-
-        Both come from one source over one path, so they share one fate (delay, loss,
-        duplication): the ground controller never holds half a tick.
-        """
-        if self._zenoh_impaired is None:
-            self._release_samples(samples, tick_ms)
-            return
-        for release, item in self._zenoh_impaired.offer(samples, self.sim_time, self._flight_time()):
-            if release <= self.sim_time + 1e-12:
-                self._release_samples(item, tick_ms)
-            else:
-                heapq.heappush(self._outgoing, (release, next(self._order), "payload", tick_ms, item, None))
-
-    def _release_samples(self, samples: tuple, tick_ms: int) -> None:
-        payload, links, stamp = samples
-        # Links first: when the payload sample arrives its tick is complete. Both carry the Zenoh
-        # timestamp (wall clock) of the tick's measurement, as a motion-capture system stamps its
-        # frames: a receiver can tell how old a sample is however long it was under way.
-        self._pub_links.put(links, timestamp=stamp)
-        self._pub_payload.put(payload, timestamp=stamp)
-        self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
-        self._released_tick = max(self._released_tick, tick_ms)
-
-    def _flush(self) -> None:
-        """Deliver the delayed packets whose time has come, in both directions."""
-        now = self.sim_time + 1e-12
-        while self._incoming and self._incoming[0][0] <= now:
-            _, _, i, rx = heapq.heappop(self._incoming)
-            self._handle(i, rx)
-        while self._outgoing and self._outgoing[0][0] <= now:
-            _, _, kind, a, data, address = heapq.heappop(self._outgoing)
-            if kind == "mavlink":
-                self._release_mavlink(a[0], data, address, a[1])
-            else:
-                self._release_samples(data, a)
-
-    def _state_tick_ms(self, i: int, stamp_ms: int) -> int:
-        """The telemetry tick (plant ms) whose state a setpoint stamped ``stamp_ms`` answers.
-
-        The ground station stamps each setpoint with the time of the state it was computed
-        from, on that vehicle's own clock (its mapping of our clock onto the vehicle's).
-        """
-        period_ms = 1000.0 / self.config.telemetry_rate_hz
-        sim_ms = self.vehicles[i].clock.sim_time(stamp_ms / 1e3) * 1e3
-        return int(round(round(sim_ms / period_ms) * period_ms))
-
-    def _record_latency(self, vehicle, arrival_ns):
-        tick = (self._released_tick if self._is_firmware(vehicle.index)
-                else self._state_tick_ms(vehicle.index, vehicle.setpoint.time_boot_ms))
-        sent = self._tick_sent_ns.get(tick)
-        if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
-            self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
-            if (tick, vehicle.index) not in self._first_arrival:
-                self._first_arrival[(tick, vehicle.index)] = (sent, arrival_ns)
-
     # -- main loop -------------------------------------------------------------------
 
     def _main_loop(self):
@@ -507,46 +253,6 @@ class PlantServer:
                     self.stats.overruns += 1  # a telemetry tick starts more than one physics step late
                 if delay < -0.1:  # far behind (the machine stalled): resynchronize rather than sprint
                     next_wall = time.monotonic()
-
-    def _locked(self) -> bool:
-        """Lockstep holds the clock for the ground station in flight; with real firmware, from the start:
-        a firmware's state at take-off depends on when in its time each command reached it."""
-        return self.config.lockstep and (self.phase == zenoh_link.PHASE_FLYING or bool(self.firmware_fleets))
-
-    def _wait_for_setpoints(self, tick: int):
-        """Lockstep: hold simulated time until the ground controller has answered the state of ``tick``.
-
-        Waits up to the lockstep timeout for the first setpoint computed from that
-        state, then at most ``LOCKSTEP_STRAGGLER_S`` for the other armed vehicles that it
-        answered last tick (the ground controller sends a cycle's setpoints back to back,
-        and sends none to a vehicle whose data it holds too old). Counted on arrival at the sockets, before
-        any uplink impairment, so lost setpoints do not stall the simulation.
-        """
-        deadline = time.monotonic() + self.config.lockstep_timeout_s
-        first_seen = None
-        previous_tick = tick - int(round(self.steps_per_tick * self.dt * 1000))
-        flying = self.phase == zenoh_link.PHASE_FLYING
-        while not self._stop.is_set():
-            self._process_inbox()
-            # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
-            candidates = [i for i, v in enumerate(self.vehicles) if v.armed] if flying else list(range(len(self.vehicles)))
-            answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
-            # Vehicles the ground controller answered last tick are expected now; one it has stopped
-            # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
-            expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
-            if all(i in answered for i in expected):
-                return
-            now = time.monotonic()
-            if answered and first_seen is None:
-                first_seen = now
-            if first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S:
-                return
-            if now > deadline:
-                self.stats.lockstep_timeouts += 1
-                self.stats.lockstep_timeout_at_s.append(
-                    [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
-                return
-            time.sleep(0.0001)
 
     def _restart_impairment(self):
         """The links' random draws start at the flight's start: the set-up before it runs on the wall
@@ -722,60 +428,6 @@ class PlantServer:
         return (zenoh_link.encode_payload(header, st.x0, st.v0, st.R0, st.Omega0),
                 zenoh_link.encode_links(header, st.q, st.omega, self.tension, self.slack_events))
 
-    # -- report ----------------------------------------------------------------------
-
-    def report(self) -> dict:
-        lat = np.array(self.stats.latency_ms)
-        return {
-            "outcome": self.stats.outcome,
-            "sim_time_s": self.sim_time,
-            "flight_started_s": self.stats.flight_started_s,
-            "flight_ended_s": self.stats.flight_ended_s,
-            "flight_wall_s": self.stats.flight_wall_s,
-            "release_thrust_ratio": self.stats.release_thrust_ratio,
-            "ticks": self.stats.ticks,
-            "overruns": self.stats.overruns,
-            "lockstep_timeouts": self.stats.lockstep_timeouts,
-            "lockstep_timeout_at_s": self.stats.lockstep_timeout_at_s[:100],
-            "ticks_without_setpoint": self.stats.ticks_without_setpoint,
-            "slack_ticks": self.stats.slack_ticks,
-            "inbox_overflows": self.stats.inbox_overflows,
-            "handler_errors": self.stats.handler_errors,
-            "slack_events": self.slack_events.tolist(),
-            "latency_ms": {
-                "count": int(lat.size),
-                "p50": float(np.percentile(lat, 50)) if lat.size else None,
-                "p99": float(np.percentile(lat, 99)) if lat.size else None,
-                "max": float(lat.max()) if lat.size else None,
-            },
-            "impairment": self._impairment_report(),
-            "physics_step_ms": _percentiles(self._step_ns, 1e-6),
-            "setpoint_timeline": [[tick, i, sent, arrival] for (tick, i), (sent, arrival) in self._first_arrival.items()],
-            "telemetry_tick_ms": _percentiles(self._tick_ns, 1e-6),
-            "vehicles": [{**v.report(), "bad_datagrams": self.endpoints[i].counters.bad_datagrams,
-                          **({"link_guard": self.guards[i].report()} if self.guards[i] is not None else {}),
-                          **({"signing": self.signings[i].report()} if self.signings[i] is not None else {})}
-                         for i, v in enumerate(self.vehicles)],
-            "firmware": [fleet.report() for fleet in self.firmware_fleets],
-        }
-
-    def _impairment_report(self) -> dict | None:
-        if self._uplinks is None:
-            return None
-        ids = [int(v) for v in self.system.vehicle_ids]
-        report = self.impairment_plan.as_dict(ids)
-        report["counters"] = {
-            **{f"vehicle {v} up": impairment.merged_counters([link.counters for link in self._uplinks[i]])
-               for i, v in enumerate(ids)},
-            **{f"vehicle {v} down": self._downlinks[i].counters.as_dict() for i, v in enumerate(ids)},
-            "zenoh": self._zenoh_impaired.counters.as_dict(),
-        }
-        return report
-
-    def _write_stats(self):
-        if self.config.stats_file:
-            Path(self.config.stats_file).write_text(json.dumps(self.report(), indent=2))
-
 
 def _once(compute):
     """``compute`` called at most once, however often the result is asked for."""
@@ -786,13 +438,6 @@ def _once(compute):
             result.append(compute())
         return result[0]
     return get
-
-
-def _percentiles(values, scale=1.0) -> dict:
-    if not values:
-        return {"count": 0}
-    a = np.asarray(values, dtype=float) * scale
-    return {"count": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
 
 
 def run(config: PlantConfig) -> int:

@@ -18,7 +18,8 @@ from protocol.system import load_system
 from sitl_plant.autopilots import make_fleets
 from sitl_plant.clock import vehicle_clocks
 from sitl_plant.link_guard import NOT_FLYING_IT
-from sitl_plant.server import INBOX_PER_CALL, PlantConfig, PlantServer
+from sitl_plant.message_routing import INBOX_PER_CALL
+from sitl_plant.server import PlantConfig, PlantServer
 
 from .fuzz import READ_BY_US, frames, hostile_message
 from .hostile import Hostile

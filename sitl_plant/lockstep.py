@@ -1,0 +1,101 @@
+"""Which tick each setpoint answers, lockstep's wait for them, and the loop latency measured from them.
+
+In lockstep the plant, once flying, advances one control period only when every armed vehicle's
+setpoint for the state just sent has arrived (or after ``lockstep_timeout_s``). A mixin of
+:class:`sitl_plant.server.PlantServer`.
+"""
+
+from __future__ import annotations
+
+import time
+
+from protocol import zenoh_link
+
+# Lockstep: how long to wait for the rest of a tick's setpoints once the first is in. The ground
+# controller sends them back to back, but a loaded machine can deschedule it in between for a
+# long while (stalls of 0.1-0.25 s are seen here); a late one would act a step later and the run
+# would not repeat. Only vehicles answered the tick before are waited for, so a vehicle the
+# ground controller stops answering costs this once, not every tick.
+LOCKSTEP_STRAGGLER_S = 0.3
+
+# How long lockstep holds the clock for a tick no setpoint has answered. Where the links are impaired
+# (a tick's state lost or delayed on its way) or a firmware is in the loop (its own timing), some
+# ticks go unanswered in normal running (a few per flight, docs/faults.md): the plant steps on after
+# LOSSY_TIMEOUT_S (the ground controller's own wait for a late input, gcs LOCKSTEP_INPUT_WAIT_S, is
+# as long). Otherwise every state reaches the ground controller, and a tick goes unanswered only
+# when it stalls or is gone: CLEAN_TIMEOUT_S, eight times the longest stall of this shared machine
+# seen (~0.25 s), keeps a stall from making a lockstep run step without its commands (at 0.5 s one
+# CI run in a few counted one). Shorter than the ground controller's 3 s without input before it
+# gives up.
+LOSSY_TIMEOUT_S = 0.5
+CLEAN_TIMEOUT_S = 2.0
+
+
+def lockstep_timeout_for(configured: float | None, impaired: bool, firmware: bool) -> float:
+    """The lockstep timeout: as configured, else by whether ticks go unanswered in normal running."""
+    if configured is not None:
+        return configured
+    return LOSSY_TIMEOUT_S if impaired or firmware else CLEAN_TIMEOUT_S
+
+
+class Lockstep:
+    """PlantServer's setpoint ticks, lockstep wait and latency (see the module docstring)."""
+
+    def _state_tick_ms(self, i: int, stamp_ms: int) -> int:
+        """The telemetry tick (plant ms) whose state a setpoint stamped ``stamp_ms`` answers.
+
+        The ground station stamps each setpoint with the time of the state it was computed
+        from, on that vehicle's own clock (its mapping of our clock onto the vehicle's).
+        """
+        period_ms = 1000.0 / self.config.telemetry_rate_hz
+        sim_ms = self.vehicles[i].clock.sim_time(stamp_ms / 1e3) * 1e3
+        return int(round(round(sim_ms / period_ms) * period_ms))
+
+    def _record_latency(self, vehicle, arrival_ns):
+        tick = (self._released_tick if self._is_firmware(vehicle.index)
+                else self._state_tick_ms(vehicle.index, vehicle.setpoint.time_boot_ms))
+        sent = self._tick_sent_ns.get(tick)
+        if sent is not None and self.phase == zenoh_link.PHASE_FLYING:
+            self.stats.latency_ms.append((arrival_ns - sent) / 1e6)
+            if (tick, vehicle.index) not in self._first_arrival:
+                self._first_arrival[(tick, vehicle.index)] = (sent, arrival_ns)
+
+    def _locked(self) -> bool:
+        """Lockstep holds the clock for the ground station in flight; with real firmware, from the start:
+        a firmware's state at take-off depends on when in its time each command reached it."""
+        return self.config.lockstep and (self.phase == zenoh_link.PHASE_FLYING or bool(self.firmware_fleets))
+
+    def _wait_for_setpoints(self, tick: int):
+        """Lockstep: hold simulated time until the ground controller has answered the state of ``tick``.
+
+        Waits up to the lockstep timeout for the first setpoint computed from that
+        state, then at most ``LOCKSTEP_STRAGGLER_S`` for the other armed vehicles that it
+        answered last tick (the ground controller sends a cycle's setpoints back to back,
+        and sends none to a vehicle whose data it holds too old). Counted on arrival at the sockets, before
+        any uplink impairment, so lost setpoints do not stall the simulation.
+        """
+        deadline = time.monotonic() + self.lockstep_timeout_s
+        first_seen = None
+        previous_tick = tick - int(round(self.steps_per_tick * self.dt * 1000))
+        flying = self.phase == zenoh_link.PHASE_FLYING
+        while not self._stop.is_set():
+            self._process_inbox()
+            # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
+            candidates = [i for i, v in enumerate(self.vehicles) if v.armed] if flying else list(range(len(self.vehicles)))
+            answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
+            # Vehicles the ground controller answered last tick are expected now; one it has stopped
+            # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
+            expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
+            if all(i in answered for i in expected):
+                return
+            now = time.monotonic()
+            if answered and first_seen is None:
+                first_seen = now
+            if first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S:
+                return
+            if now > deadline:
+                self.stats.lockstep_timeouts += 1
+                self.stats.lockstep_timeout_at_s.append(
+                    [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
+                return
+            time.sleep(0.0001)

@@ -1,0 +1,199 @@
+"""The plant's traffic: datagrams timestamped on arrival by a thread of their own, handled between
+physics steps (the ground stations' and firmwares' first, a flood from elsewhere bounded), each way
+through its link impairment, and the Zenoh samples published.
+
+A mixin of :class:`sitl_plant.server.PlantServer`: it uses the server's sockets (``endpoints``,
+firmware fleets), vehicles, guards, inboxes, impairment links and publishers.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import queue
+import select
+import time
+
+# Bounded work under a flood of datagrams (ours are a dozen per tick): the receiving thread reads at
+# most RECEIVE_BURST from a socket before the next, queues at most INBOX_LIMIT, and the main loop
+# handles at most INBOX_PER_CALL between two physics steps.
+RECEIVE_BURST = 64
+INBOX_LIMIT = 4096
+INBOX_PER_CALL = 64
+
+log = logging.getLogger("sitl_plant")
+
+
+class MessageRouting:
+    """PlantServer's receiving, handling and sending (see the module docstring)."""
+
+
+    def _receive_loop(self):
+        """Timestamp datagrams as they arrive; the main loop handles them between physics steps."""
+        socks = {e.sock: (i, False) for i, e in enumerate(self.endpoints)}
+        for fleet in self.firmware_fleets:  # and what the firmwares send, to pass on
+            socks.update({sock: (i, True) for sock, i in fleet.telemetry_sockets()})
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select(list(socks), [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            for sock in ready:
+                i, from_firmware = socks[sock]
+                for _ in range(RECEIVE_BURST):  # then the next socket: a flood on one cannot starve the others
+                    try:
+                        data, address = sock.recvfrom(65536)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except OSError:
+                        break
+                    item = (i, data, address, time.monotonic_ns(), from_firmware)
+                    if from_firmware or address == self.vehicles[i].gcs_address:
+                        self._inbox_trusted.put(item)
+                    elif self._inbox.qsize() >= INBOX_LIMIT:
+                        self.stats.inbox_overflows += 1  # a flood: dropped here, not queued without end
+                    else:
+                        self._inbox.put(item)
+
+    def _process_inbox(self):
+        """What arrived, up to INBOX_PER_CALL datagrams (called every physics step, and while lockstep
+        waits), the ground stations' and firmwares' first: the physics goes on under a flood from
+        elsewhere, which waits in the inbox or is dropped."""
+        for _ in range(INBOX_PER_CALL):
+            try:
+                i, data, address, arrival_ns, from_firmware = self._inbox_trusted.get_nowait()
+            except queue.Empty:
+                try:
+                    i, data, address, arrival_ns, from_firmware = self._inbox.get_nowait()
+                except queue.Empty:
+                    return
+            if from_firmware:
+                self._relay_from_firmware(i, data, address)
+                continue
+            guard = self.guards[i]
+            for rx in self.endpoints[i].decode(data, address, arrival_ns):
+                if guard is not None and not guard.admit(rx):
+                    continue
+                if rx.message.get_type() == "SET_ATTITUDE_TARGET":
+                    stamp = self._answered_tick(i, rx.message)
+                    self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
+                    self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
+                if self._uplinks is None:
+                    self._handle(i, rx)
+                    continue
+                link = self._uplinks[i][0 if rx.message.get_type() == "SET_ATTITUDE_TARGET" else 1]
+                for release, item in link.offer(rx, self.sim_time, self._flight_time()):
+                    if release <= self.sim_time + 1e-12:
+                        self._handle(i, item)
+                    else:
+                        heapq.heappush(self._incoming, (release, next(self._order), i, item))
+
+    def _relay_from_firmware(self, i, data, address):
+        """A firmware vehicle's datagram: noted (its HEARTBEAT), passed on from the vehicle's socket."""
+        vehicle = self.vehicles[i]
+        self._fleet_of(i).note_source(i, address)
+        vehicle.from_firmware(data)
+        self._send(i, data, vehicle.gcs_address or self.config.gcs_address)
+
+    def _fleet_of(self, i):
+        return next(f for f in self.firmware_fleets if i in f.indices)
+
+    def _answered_tick(self, i, msg) -> int:
+        """The tick whose state a setpoint answers: by its stamp, on the vehicle's clock; for a firmware
+        vehicle, the newest state sent (a ground station cannot be expected to know which of the
+        firmware's own messages came from which plant tick)."""
+        if self._is_firmware(i):
+            return self._released_tick
+        return self._state_tick_ms(i, int(msg.time_boot_ms))
+
+    def _is_firmware(self, i) -> bool:
+        return getattr(self.vehicles[i], "to_firmware", None) is not None
+
+    def _handle(self, i, rx):
+        vehicle = self.vehicles[i]
+        msg = rx.message
+        if not vehicle.addressed_to_us(msg):
+            return  # for another vehicle or component: each autopilot has its own rules
+        guard = self.guards[i]
+        if guard is None or guard.may_redirect_telemetry(rx):
+            vehicle.gcs_address = rx.address
+        before, armed_before = vehicle.accepted, vehicle.armed
+        try:
+            vehicle.handle(msg, self.sim_time, lambda m, i=i, a=rx.address: self._send(i, self.endpoints[i].pack(m), a))
+        except Exception as exc:  # a message no rule foresaw: counted and dropped, never the end of the loop
+            self._handler_error(vehicle, msg, exc)
+            return
+        if guard is not None:
+            guard.handled(rx, armed_before, vehicle.armed)
+        if vehicle.accepted > before:
+            self._record_latency(vehicle, rx.arrival_ns)
+
+    def _handler_error(self, vehicle, msg, exc: Exception) -> None:
+        key = f"{msg.get_type()}: {type(exc).__name__}"
+        if key not in self.stats.handler_errors:
+            log.error("vehicle %d: %s from %d/%d raised %r; dropped (and every such message from now on, counted)",
+                      vehicle.system_id, msg.get_type(), msg.get_srcSystem(), msg.get_srcComponent(), exc)
+        self.stats.handler_errors[key] = self.stats.handler_errors.get(key, 0) + 1
+
+    def _flight_time(self) -> float | None:
+        return None if self.flight_start is None else (self._step_index - self._flight_start_step) * self.dt
+
+    def _send(self, i, data: bytes, address, state_tick_ms: int | None = None) -> None:
+        """A MAVLink packet from vehicle i, through its downlink impairment.
+
+        ``state_tick_ms``: the packet carries the state of that tick (ATTITUDE_QUATERNION),
+        which in lockstep the ground controller is then waited for to answer.
+        """
+        if self._downlinks is None:
+            self._release_mavlink(i, data, address, state_tick_ms)
+            return
+        for release, item in self._downlinks[i].offer(data, self.sim_time, self._flight_time()):
+            if release <= self.sim_time + 1e-12:
+                self._release_mavlink(i, item, address, state_tick_ms)
+            else:
+                heapq.heappush(self._outgoing, (release, next(self._order), "mavlink", (i, state_tick_ms), item, address))
+
+    def _release_mavlink(self, i, data, address, state_tick_ms):
+        self.endpoints[i].send_raw(data, address)
+        # A vehicle's state alone is answered only while no payload sample is on its way (a Zenoh gap):
+        # otherwise the ground controller rightly waits for that sample, and so would we.
+        if state_tick_ms is not None and not any(entry[2] == "payload" for entry in self._outgoing):
+            self._awaiting_tick = max(self._awaiting_tick or -1, state_tick_ms)
+
+    def _put(self, samples: tuple, tick_ms: int) -> None:
+        """This tick's (payload, links, Zenoh timestamp) samples, through the Zenoh impairment.
+
+        Both come from one source over one path, so they share one fate (delay, loss,
+        duplication): the ground controller never holds half a tick.
+        """
+        if self._zenoh_impaired is None:
+            self._release_samples(samples, tick_ms)
+            return
+        for release, item in self._zenoh_impaired.offer(samples, self.sim_time, self._flight_time()):
+            if release <= self.sim_time + 1e-12:
+                self._release_samples(item, tick_ms)
+            else:
+                heapq.heappush(self._outgoing, (release, next(self._order), "payload", tick_ms, item, None))
+
+    def _release_samples(self, samples: tuple, tick_ms: int) -> None:
+        payload, links, stamp = samples
+        # Links first: when the payload sample arrives its tick is complete. Both carry the Zenoh
+        # timestamp (wall clock) of the tick's measurement, as a motion-capture system stamps its
+        # frames: a receiver can tell how old a sample is however long it was under way.
+        self._pub_links.put(links, timestamp=stamp)
+        self._pub_payload.put(payload, timestamp=stamp)
+        self._awaiting_tick = max(self._awaiting_tick or -1, tick_ms)
+        self._released_tick = max(self._released_tick, tick_ms)
+
+    def _flush(self) -> None:
+        """Deliver the delayed packets whose time has come, in both directions."""
+        now = self.sim_time + 1e-12
+        while self._incoming and self._incoming[0][0] <= now:
+            _, _, i, rx = heapq.heappop(self._incoming)
+            self._handle(i, rx)
+        while self._outgoing and self._outgoing[0][0] <= now:
+            _, _, kind, a, data, address = heapq.heappop(self._outgoing)
+            if kind == "mavlink":
+                self._release_mavlink(a[0], data, address, a[1])
+            else:
+                self._release_samples(data, a)
