@@ -5,7 +5,7 @@ The real-time loop latency (``bench.realtime``) is the time from the plant sendi
 vehicle's SET_ATTITUDE_TARGET arriving back at the plant. This measures the same exchange with all
 the work taken out: a "plant" here sends n datagrams of an ATTITUDE_QUATERNION's size and puts two
 Zenoh samples of the payload's and links' sizes every 5 ms; a second process, the "ground
-controller", polls its socket and subscribers without sleeping (as ``gcs.loop`` does when a tick is
+controller", polls its socket and subscribers without sleeping (as ``gcs.input_wait`` does when a tick is
 due), and once the tick is complete sends n datagrams of a SET_ATTITUDE_TARGET's size back. The
 latency of each reply is its arrival (read by a thread blocked in ``recv``, as the plant's receive
 thread) less the tick's send time. Same Zenoh set-up as ``gcs demo``: peer mode over a Unix socket.

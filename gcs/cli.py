@@ -166,7 +166,7 @@ def main(argv=None) -> int:
         print(describe_system(system))
         return 0
     from .claim import VehiclesTaken
-    from .loop import ConnectionTimeout
+    from .flight import ConnectionTimeout
     from protocol.mavlink_link import PortInUseError
     from protocol.zenoh_link import RouterUnreachable
     from protocol.mavlink_signing import SigningKeyError
@@ -232,7 +232,8 @@ def _fly(args, system) -> int:
 
 
 def _fly_with(args, system, tlog: str | None) -> int:
-    from .loop import FlyConfig, fly
+    from .flight import FlyConfig
+    from .ground_station import fly
 
     result = fly(FlyConfig(
         system=system, trajectory=args.trajectory, duration_s=args.duration, control_rate_hz=args.control_rate,
@@ -287,7 +288,7 @@ def _report(args) -> int:
 
 
 def _input_waits(args) -> dict:
-    from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig
+    from .flight import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig
 
     if args.input_wait is not None:
         return dict(input_wait_s=args.input_wait / 1e3)

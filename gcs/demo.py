@@ -21,7 +21,8 @@ import numpy as np
 
 from protocol.system import System, system_description
 
-from .loop import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig, GroundStation
+from .flight import LOCKSTEP_ATTITUDE_WAIT_S, LOCKSTEP_INPUT_WAIT_S, FlyConfig
+from .ground_station import GroundStation
 
 
 @dataclass

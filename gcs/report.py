@@ -21,7 +21,7 @@ import numpy as np
 from protocol.system import System, system_from_dict
 
 from .metrics import FlightLog, final_window_errors
-from .recording import FLIGHT_METADATA, LINKS_TOPIC, PAYLOAD_TOPIC, RECORDING_NAME, SYSTEM_ATTACHMENT, VEHICLES_TOPIC
+from .recording import FLIGHT_METADATA, LINKS_TOPIC, PAYLOAD_TOPIC, SYSTEM_ATTACHMENT, VEHICLES_TOPIC
 
 
 class RecordingError(ValueError):

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 
 from gcs.demo import DemoConfig, run_demo, stop_plant
-from gcs.loop import FlyConfig
+from gcs.flight import FlyConfig
 from gcs.metrics import FlightLog, tracking_errors
 from gcs.setup import disarm_all, give_signing_key, set_up
 from gcs.vehicles import VehicleLinks

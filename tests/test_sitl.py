@@ -15,7 +15,8 @@ import pytest
 import zenoh
 
 from gcs.demo import DemoConfig, run_demo
-from gcs.loop import ConnectionTimeout, FlyConfig, fly
+from gcs.flight import ConnectionTimeout, FlyConfig
+from gcs.ground_station import fly
 from gcs.report import read_recording, summarize_recording
 from protocol import zenoh_link
 from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
@@ -36,6 +37,12 @@ def lockstep_demo(cold_lockstep_demo):
     return out, json.loads((out / "summary.json").read_text())
 
 
+# The cold lockstep demo as measured (2026-12-18, tests/conftest.py's flight): RMS over [10, 20] s and
+# maxima. Three times these are the regression thresholds, beside the README targets.
+DEMO_MEASURED = dict(payload_position_rms_m=1.308e-4, payload_attitude_error_max=5.41e-8,
+                     link_direction_error_max=7.91e-9, vehicle_attitude_error_max=9.78e-7)
+
+
 def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):
     out, summary = lockstep_demo
     assert summary["outcome"] == "landed", summary
@@ -43,12 +50,17 @@ def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):
     assert summary["payload_attitude_error_max"] <= 1e-5, summary
     assert summary["link_direction_error_max"] <= 1e-4, summary
     assert summary["vehicle_attitude_error_max"] <= 1e-3, summary
+    for name, measured in DEMO_MEASURED.items():
+        assert summary[name] <= 3 * measured, (name, summary[name], measured)
     assert summary["min_tension_n"] > 0
     assert summary["setpoints_rejected"] == 0
     assert summary["setpoints_accepted"] == summary["setpoints_sent"] > 3 * 200 * 20
     assert summary["lockstep_timeouts"] == 0, summary["lockstep_timeout_at_s"]
-    for name in ("summary.json", "states.npz", "telemetry.tlog", "fig3_errors.png", "fig2_views.png"):
+    for name in ("summary.json", "states.npz", "telemetry.tlog", "run.mcap"):
         assert (out / name).stat().st_size > 0, name
+    for name in ("fig3_errors.png", "fig2_views.png"):  # PNGs, each a full figure (~200 KB), not an empty canvas
+        figure = (out / name).read_bytes()
+        assert figure[:8] == b"\x89PNG\r\n\x1a\n" and len(figure) > 50_000, (name, len(figure))
     states = np.load(out / "states.npz")
     for key in ("t", "x0", "x0_des", "R0", "R0_des", "q", "q_des", "R", "R_des", "thrust", "tension"):
         assert key in states and len(states[key]) == len(states["t"]), key

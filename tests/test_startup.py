@@ -19,7 +19,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from gcs.loop import ConnectionTimeout, FlyConfig, _wait_for_everything
+from gcs.flight import ConnectionTimeout, FlyConfig
+from gcs.ground_station import wait_for_everything
 from protocol.system import load_system
 
 SYSTEM = load_system("lee2014")
@@ -99,7 +100,7 @@ def test_the_connect_wait_goes_on_while_the_plant_says_it_is_starting():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=1.0)
     started = time.monotonic()
-    _wait_for_everything(_config(connect_timeout_s=0.2), links, inputs)
+    wait_for_everything(_config(connect_timeout_s=0.2), links, inputs)
     assert time.monotonic() - started >= 1.0  # five connect timeouts' worth, and no error
 
 
@@ -107,7 +108,7 @@ def test_a_plant_this_process_started_is_waited_for_until_it_is_ready():
     # No token at all yet (its Zenoh link is still coming up): the process is known to be starting.
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=0.8, announces=False)
-    _wait_for_everything(_config(connect_timeout_s=0.2), links, inputs, plant_gone=lambda: None)
+    wait_for_everything(_config(connect_timeout_s=0.2), links, inputs, plant_gone=lambda: None)
     assert links.heard
 
 
@@ -115,7 +116,7 @@ def test_without_a_starting_plant_the_connect_timeout_still_ends_the_wait():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=60.0, announces=False)
     with pytest.raises(ConnectionTimeout) as info:
-        _wait_for_everything(_config(connect_timeout_s=0.2), links, inputs)
+        wait_for_everything(_config(connect_timeout_s=0.2), links, inputs)
     text = str(info.value)
     assert "after 0.2 s" in text and "no HEARTBEAT from vehicle id(s) [1, 2, 3]" in text
     assert "no plant on Zenoh either (no liveliness token payload_sitl/alive" in text
@@ -126,7 +127,7 @@ def test_a_plant_that_exits_ends_the_wait_at_once_with_its_reason():
     inputs = FakeInputs(links, starting_s=60.0)
     started = time.monotonic()
     with pytest.raises(ConnectionTimeout, match="sitl-plant exited with code 2 .cannot bind"):
-        _wait_for_everything(_config(connect_timeout_s=30.0), links, inputs,
+        wait_for_everything(_config(connect_timeout_s=30.0), links, inputs,
                              plant_gone=lambda: "sitl-plant exited with code 2 (cannot bind UDP 127.0.0.1:14560)")
     assert time.monotonic() - started < 5.0
 
@@ -135,7 +136,7 @@ def test_a_plant_that_never_gets_ready_is_given_up_after_the_startup_timeout():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=60.0)
     with pytest.raises(ConnectionTimeout, match="did not get ready within 0.5 s .liveliness token payload_sitl/alive"):
-        _wait_for_everything(_config(connect_timeout_s=0.1, startup_timeout_s=0.5), links, inputs)
+        wait_for_everything(_config(connect_timeout_s=0.1, startup_timeout_s=0.5), links, inputs)
 
 
 def test_the_demo_flies_from_a_cold_numba_cache(cold_lockstep_demo):

@@ -1,0 +1,80 @@
+"""Vehicles lost for good in flight: declared after ``lost_after_s`` of silence, rank(P) over the
+vehicles left checked and reported, the payload brought smoothly to rest and held.
+
+A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system``, ``ids``,
+``ctrl`` (replaced by the degraded controller), ``estimate``, ``trajectory`` (replaced by the hold),
+``ending``, ``period``, ``lost``, ``lost_events``, ``back_reported`` and ``_say``. README
+"Faults" says what it can and cannot hold (it holds only on the ``ideal`` profile).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.state import SystemState
+from protocol.system import allocation_rank
+
+from .trajectory import ReturnToRest, Then
+
+# Integral gain (1/s², per unit payload mass) that corrects the assumed force of a lost vehicle's
+# link from the payload's position error: the closed loop s³ + k_v s² + k_x s + k_i (k_x = k_v = 4)
+# is stable below k_i = 16; 1 corrects in a few seconds without exciting the lost link's swing.
+LOST_LINK_INTEGRAL_GAIN = 1.0
+
+
+class LostVehicleHold:
+    """FlightLoop's handling of lost vehicles (see the module docstring)."""
+
+    def _check_lost(self, t: float, ages: dict) -> None:
+        """Declare vehicles silent for ``lost_after_s`` lost for good, and hold what is left.
+
+        The lost vehicle's link still hangs on the payload and its autopilot's failsafe
+        (level, hover thrust) flies it: near a hover that is close to what the controller
+        would command it, so the law keeps its full model and the payload is brought to a
+        smooth stop where it is and held there; the trajectory is abandoned. rank(P) over
+        the vehicles left says whether they could still control the payload on their own
+        (the paper's (A1)); below 6 they cannot, and this hold is the safest thing left.
+        """
+        cfg = self.config
+        for vid in sorted(self.lost - self.back_reported):
+            if ages[f"vehicle {vid}"] <= cfg.stale_after_s:
+                self.back_reported.add(vid)
+                self._say(t, f"vehicle {vid} telemetry back; not rejoined (lost for good this flight)")
+        newly = [vid for vid in self.ids if vid not in self.lost and ages[f"vehicle {vid}"] > cfg.lost_after_s]
+        if not newly:
+            return
+        self.lost.update(newly)
+        remaining = [vid for vid in self.ids if vid not in self.lost]
+        rank = allocation_rank(self.system.attach[[self.ids.index(v) for v in remaining]])
+        verdict = (f"rank(P) = {rank} < 6: they cannot control the payload's attitude on their own"
+                   if rank < 6 else "rank(P) = 6: they could still control the payload")
+        self.ctrl = self.ctrl.degraded([self.ids.index(v) for v in newly])
+        # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
+        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
+        self.ahead = None  # prepared with the old allocation
+        action = "none (already returning to the stand)" if self.ending else self._hold(t)
+        self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
+                     f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
+        self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))
+
+    def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:
+        """Integral action on the payload position, spent on the lost links' assumed forces (payload frame).
+
+        Their real force is unknown (their failsafe, not the controller, flies them); a constant
+        error in it shows as a steady payload position error, which this removes. (Feeding back
+        a measured link tension instead made the hold chatter: a rigid link's tension answers
+        the other vehicles' commands at once.)
+        """
+        error = state.x0 - reference.position
+        k = LOST_LINK_INTEGRAL_GAIN * self.system.payload_mass * self.period / len(self.ctrl.lost)
+        self.lost_force += k * error
+        return self.lost_force @ state.R0  # payload frame, as Controller.update takes them
+
+    def _hold(self, t: float) -> str:
+        """Bring the reference smoothly to rest near where it is and hold there; says what it did."""
+        now = self.trajectory.at(t)
+        # Stop where a constant deceleration from the present velocity would: about v T / 2 ahead.
+        stop = now.position + 0.5 * self.config.hold_stop_s * now.velocity
+        self.trajectory = Then(self.trajectory, ReturnToRest(now, tuple(stop), self.config.hold_stop_s), t)
+        return (f"hold: payload brought to rest in {self.config.hold_stop_s:g} s at "
+                f"({stop[0]:.2f}, {stop[1]:.2f}, {stop[2]:.2f}) m NED and held there")
