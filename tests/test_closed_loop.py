@@ -20,12 +20,20 @@ def paper_run():
     return simulate(system, figure_eight(), paper_initial_state(system), 20.0)
 
 
+# Measured in process (2026-12-18), RMS and maxima over [10, 20] s: the regression thresholds below
+# are three times these, the README targets beside them 15 to 6000 times looser.
+PAPER_MEASURED = dict(payload_position_rms_m=1.361e-4, payload_attitude_error_max=1.320e-7,
+                      link_direction_error_max=1.655e-8, vehicle_attitude_error_max=9.886e-7)
+
+
 def test_paper_example_meets_the_tracking_thresholds(paper_run):
     e = tracking_errors(paper_run.log, 10.0, 20.0)
     assert e.payload_position_rms_m <= 2e-3, e
     assert e.payload_attitude_error_max <= 1e-5, e
     assert e.link_direction_error_max <= 1e-4, e
     assert e.vehicle_attitude_error_max <= 1e-3, e
+    for name, measured in PAPER_MEASURED.items():  # and no regression hides under the targets
+        assert getattr(e, name) <= 3 * measured, (name, getattr(e, name), measured)
 
 
 def test_paper_example_tensions_positive_after_two_seconds(paper_run):

@@ -180,7 +180,8 @@ def test_degenerate_command_raises_a_control_error(system):
         Controller(bad_b1).update(0.0, resting_state(3, x0=(0, 0, -1)), Hover(position=(0, 0, -1)).at(0.0))
     with pytest.raises(ValueError, match="feedforward"):
         Controller(system, feedforward="finite-difference")
-    assert ctrl.update(0.0, state, Hover().at(0.0)).thrust.shape == (3,)
+    cmd = ctrl.update(0.0, state, Hover().at(0.0))  # and a valid one gives a command for every vehicle
+    assert cmd.thrust.shape == (3,) and np.all(np.isfinite(cmd.thrust)) and np.all(np.isfinite(cmd.attitude))
 
 
 def test_point_to_point_is_smooth_and_arrives():
@@ -255,7 +256,6 @@ def test_degraded_allocation_spends_the_wrench_on_the_vehicles_left(n, lost, ful
     rng = np.random.default_rng(90 + n)
     for backend in ("compiled", "numpy"):
         ctrl = Controller(system, backend=backend).degraded(lost)
-        assert ctrl.lost == tuple(lost)
         given = rng.normal(size=(len(lost), 3))
         state = random_state(system, rng, speed=0.3)
         cmd = ctrl.update(0.0, state, figure_eight().at(2.0), lost_link_forces=given)

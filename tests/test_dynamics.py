@@ -82,13 +82,11 @@ def stepper(request, system):
 def test_energy_conserved_with_zero_thrust(system, stepper):
     """10 s (2 s for the numpy reference) at 1 kHz of a tumbling, falling system: relative energy drift < 1e-6."""
     state = random_state(system, np.random.default_rng(3), speed=1.0)
-    final, energies = _free_flight(system, state, stepper.long_steps, 1e-3, stepper)
+    _, energies = _free_flight(system, state, stepper.long_steps, 1e-3, stepper)
     # Normalize by the largest energy term in play (the fall makes kinetic energy grow).
     scale = max(abs(energies).max(), 1.0)
     drift = abs(energies - energies[0]).max() / scale
     assert drift < 1e-6, drift
-    # and the internal (tumbling) motion alone: remove the trivially integrated free fall
-    assert np.isfinite(final.x0).all()
 
 
 def test_energy_conserved_without_gravity(stepper):

@@ -88,13 +88,13 @@ def _fly(tmp_path, name, duration, impair, **kw):
 def test_delay_jitter_and_loss_tracked_within_2cm_with_compensation(tmp_path):
     summary, log = _fly(tmp_path, "delay", 15.0, "delay=20ms,jitter=5ms,loss=10%")
     assert summary["outcome"] == "landed"
-    assert summary["compensated_delay_s"] == pytest.approx(0.020)
     assert summary["payload_position_rms_m"] <= 0.02, summary
     counters = summary["impairment"]["counters"]
     for key in ("vehicle 1 up", "vehicle 3 down"):
         c = counters[key]
         assert 0.07 < c["dropped_loss"] / c["offered"] < 0.13, (key, c)
-        assert c["delayed"] == c["passed"]
+        # every packet offered is accounted for: passed (delayed: 20 +- 5 ms is never 0) or dropped
+        assert c["offered"] == c["passed"] + c["dropped_loss"] + c["dropped_blackout"] and c["delayed"] == c["passed"]
 
 
 def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):

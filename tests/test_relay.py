@@ -126,4 +126,6 @@ def test_gcs_flies_the_plant_through_the_relay_in_real_time(tmp_path):
     assert 10.0 <= latency["p50"] < 20.0, latency
     counters = json.loads(stats_file.read_text())["counters"]
     assert {f"vehicle {v} {d}" for v in (1, 2, 3) for d in ("up", "down")} <= set(counters), counters
-    assert all(c["passed"] > 100 and c["delayed"] == c["passed"] for c in counters.values()), counters
+    # every packet accounted for (passed or dropped), and all of them relayed late (10 ms is never 0)
+    assert all(c["passed"] > 100 and c["offered"] == c["passed"] + c["dropped_loss"] + c["dropped_blackout"]
+               and c["delayed"] == c["passed"] for c in counters.values()), counters
