@@ -183,9 +183,11 @@ def test_malformed_setpoints_and_datagrams_are_counted_and_dropped(tmp_path):
     assert stats["vehicles"][1]["setpoints_accepted"] == 0  # the one addressed to 2 went to 1's socket: ignored
 
 
-def _stream(links, ids, seconds, throttle=HOVER_THROTTLE):
+def _stream(links, ids, seconds, throttle=HOVER_THROTTLE, until=None):
+    """Setpoints to ``ids`` every 20 ms for ``seconds``, or (``until``) until that condition holds,
+    at most ``seconds``: an event waited for, not a time a stall of this machine can outlast."""
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    while time.monotonic() < end and not (until is not None and until()):
         links.send_attitude_targets(ids, 0, np.tile(LEVEL, (len(ids), 1, 1)), np.zeros((len(ids), 3)),
                                     np.full(len(ids), throttle))
         pump(links, 0.02)
@@ -198,11 +200,15 @@ def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
             guided_nogps(links, vid)
             links.arm(vid)
         _stream(links, [1, 2, 3], 0.5)
-        _stream(links, [1, 3], 1.6)          # vehicle 2 hears nothing for 1.6 s
+        silent_from = time.monotonic()
+        # vehicle 2 hears nothing until it says so (its timeout is 1 s), at most 10 s
+        _stream(links, [1, 3], 10.0, until=lambda: any("setpoint timeout" in t for t in links.vehicles[2].statustext))
+        silent_s = time.monotonic() - silent_from
         timed_out = list(links.vehicles[2].statustext)
-        _stream(links, [1, 2, 3], 0.5)
+        _stream(links, [1, 2, 3], 10.0, until=lambda: any("setpoints resumed" in t for t in links.vehicles[2].statustext))
         stats = plant.stop()
     assert any("setpoint timeout" in t for t in timed_out), timed_out
+    assert silent_s >= 1.0, silent_s  # not before its 1 s
     assert any("setpoints resumed" in t for t in links.vehicles[2].statustext)
     assert [v["setpoint_timeouts"] for v in stats["vehicles"]] == [0, 1, 0]
     assert stats["flight_started_s"] is not None
@@ -214,7 +220,10 @@ def test_ground_contact_ends_the_flight_as_a_crash(tmp_path):
         for vid in (1, 2, 3):
             guided_nogps(links, vid)
             links.arm(vid)
-        _stream(links, [1, 2, 3], 1.5, throttle=0.0)  # motors idle: it falls 0.2 m onto the ground
+        def crashed():
+            return any("CRASH" in t for v in links.vehicles.values() for t in v.statustext)
+
+        _stream(links, [1, 2, 3], 10.0, throttle=0.0, until=crashed)  # motors idle: it falls 0.2 m onto the ground
         texts = [t for v in links.vehicles.values() for t in v.statustext]
         stats = plant.stop()
     assert stats["outcome"] == "crash"
@@ -237,7 +246,8 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
             payload, links = sub.latest()
             # a bad sample on the same key is counted and dropped
             session.put(zenoh_link.keys().payload, b"not a sample")
-            for _ in range(20):  # polled more often than the ring fills
+            deadline = time.monotonic() + 10
+            while sub.bad_samples < 1 and time.monotonic() < deadline:  # polled more often than the ring fills
                 time.sleep(0.01)
                 sub.poll()
             assert sub.bad_samples >= 1
