@@ -157,15 +157,17 @@ class _Channels:
     """The writer's schemas and channels, registered on first use."""
 
     def __init__(self, writer):
-        self.writer, self.ids = writer, {}
+        self.writer, self.ids, self.schemas = writer, {}, {}
         self.sequence = 0
 
     def write(self, topic: str, stamp_ns: int, record: dict, schema) -> None:
         channel = self.ids.get(topic)
         if channel is None:
             schema_doc = schema() if callable(schema) else schema
-            schema_id = self.writer.register_schema(name=schema_doc["title"], encoding="jsonschema",
-                                                    data=json.dumps(schema_doc).encode())
+            schema_id = self.schemas.get(schema_doc["title"])  # one schema per message type, whichever vehicle
+            if schema_id is None:
+                schema_id = self.schemas[schema_doc["title"]] = self.writer.register_schema(
+                    name=schema_doc["title"], encoding="jsonschema", data=json.dumps(schema_doc).encode())
             channel = self.ids[topic] = self.writer.register_channel(topic=topic, message_encoding="json",
                                                                      schema_id=schema_id)
         self.sequence += 1

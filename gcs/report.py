@@ -59,7 +59,10 @@ def read_recording(path: str | Path) -> Recording:
     if system_text is None or flight is None:
         raise RecordingError(f"{path}: no {SYSTEM_ATTACHMENT!r} attachment or {FLIGHT_METADATA!r} metadata "
                              "(not written by gcs demo or gcs fly --mcap)")
-    system = system_from_dict(tomllib.loads(system_text), f"{path}:{SYSTEM_ATTACHMENT}")
+    try:
+        system = system_from_dict(tomllib.loads(system_text), f"{path}:{SYSTEM_ATTACHMENT}")
+    except ValueError as exc:  # not TOML, or not a valid system description
+        raise RecordingError(f"{path}: its {SYSTEM_ATTACHMENT} is not a valid system description ({exc})") from exc
     return Recording(system, _flight_log(rows, path), flight, dict(counts))
 
 

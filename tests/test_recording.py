@@ -122,6 +122,9 @@ def test_nan_fields_are_written_as_null_and_a_file_without_our_parts_is_refused(
         writer.finish()
     with pytest.raises(RecordingError, match="no 'system.toml' attachment"):
         read_recording(bare)
+    write_recording(tmp_path / "bad-system.mcap", tlog, None, "payload = [not toml", {"outcome": "landed"})
+    with pytest.raises(RecordingError, match="system.toml is not a valid system description"):
+        read_recording(tmp_path / "bad-system.mcap")
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     with pytest.raises(RecordingError, match="not a readable MCAP"):
         read_recording(tmp_path / "junk.mcap")
