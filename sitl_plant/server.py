@@ -193,12 +193,14 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             self._session = session
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
             self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
-            token = session.liveliness().declare_token(keys.alive)
-            starting.undeclare()
             receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
             receiver.start()
+            # Said before the token goes up: whoever sees the plant ready can read where its vehicles are
+            # (a test read the log between the two on a loaded machine, and found no line).
             log.info("plant up: %d vehicles at %s, GCS %s, zenoh %s, %s", self.system.n, self.vehicle_addresses,
                      cfg.gcs_address, cfg.zenoh_listen or cfg.zenoh_connect, "lockstep" if cfg.lockstep else f"real time x{cfg.speed}")
+            token = session.liveliness().declare_token(keys.alive)
+            starting.undeclare()
             self._main_loop()
             token.undeclare()
         except FirmwareFailed:

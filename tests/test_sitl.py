@@ -208,7 +208,9 @@ def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
         _stream(links, [1, 2, 3], 10.0, until=lambda: any("setpoints resumed" in t for t in links.vehicles[2].statustext))
         stats = plant.stop()
     assert any("setpoint timeout" in t for t in timed_out), timed_out
-    assert silent_s >= 1.0, silent_s  # not before its 1 s
+    # not before its 1 s, counted on the plant's clock from the last setpoint it got: up to a 20 ms
+    # streaming period before our count began (0.987 s measured under load)
+    assert silent_s >= 0.95, silent_s
     assert any("setpoints resumed" in t for t in links.vehicles[2].statustext)
     assert [v["setpoint_timeouts"] for v in stats["vehicles"]] == [0, 1, 0]
     assert stats["flight_started_s"] is not None
