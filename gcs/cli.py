@@ -256,7 +256,7 @@ def _fly_with(args, system, tlog: str | None) -> int:
         from .recording import flight_metadata, write_recording
 
         write_recording(args.mcap, tlog, result.log, system_description(args.system),
-                        flight_metadata(args.system, args.trajectory, args.duration, result.outcome))
+                        flight_metadata(system, args.system, args.trajectory, args.duration, result.outcome))
     print(f"flight {result.outcome}: {result.setpoints_sent} setpoints in {result.cycles} cycles, "
           f"{result.missed_samples} payload samples missed, compute p50 {result.compute_ms['p50']:.2f} ms")
     for vid, clock in result.clocks.items():

@@ -97,7 +97,8 @@ def run_demo(config: DemoConfig) -> dict:
         from .recording import RECORDING_NAME, flight_metadata, write_recording
 
         write_recording(out / RECORDING_NAME, out / "telemetry.tlog", result.log, system_description(config.system_name),
-                        flight_metadata(config.system_name, config.trajectory, config.duration_s, summary["outcome"]))
+                        flight_metadata(config.system, config.system_name, config.trajectory, config.duration_s,
+                                        summary["outcome"]))
     if result.log is not None:
         result.log.save_npz(out / "states.npz")
         if config.plots:

@@ -19,7 +19,8 @@ kept anyway). Channels (JSON messages, ``jsonschema`` schemas):
     attitudes also as quaternions (``orientation``), which Foxglove's 3D panel reads.
 
 Metadata ``flight`` holds what is not in the messages (the system's name, the trajectory's
-duration, the outcome); the attachment ``system.toml`` is the system description flown, so that
+duration, the outcome, each vehicle's autopilot as flown); the attachment ``system.toml`` is the
+system description by that name (its geometry and gains; autopilot overrides are in ``flight``), so that
 ``gcs report`` can draw the figures from the recording alone (:mod:`gcs.report`).
 """
 
@@ -175,9 +176,11 @@ class _Channels:
                                 data=json.dumps(record, allow_nan=False).encode(), sequence=self.sequence)
 
 
-def flight_metadata(system_name: str, trajectory: str, duration_s: float, outcome: str) -> dict:
-    """The ``flight`` metadata of a recording: what the report needs that no message carries."""
-    return {"system": system_name, "trajectory": trajectory, "duration_s": duration_s, "outcome": outcome}
+def flight_metadata(system, system_name: str, trajectory: str, duration_s: float, outcome: str) -> dict:
+    """The ``flight`` metadata of a recording: what the report needs that no message carries, and each
+    vehicle's autopilot as flown (``--autopilot`` and ``--firmware`` override the description's)."""
+    return {"system": system_name, "trajectory": trajectory, "duration_s": duration_s, "outcome": outcome,
+            "autopilots": list(system.autopilots)}
 
 
 def write_recording(path: str | Path, tlog_path: str | Path | None, log: FlightLog | None,

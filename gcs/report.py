@@ -94,7 +94,8 @@ def summarize_recording(recording: Recording) -> dict:
     errors of the trajectory's last 10 s (as ``FlightResult.summary``), setpoints sent and the MAVLink
     messages each way per vehicle."""
     flight = recording.flight
-    summary = {"outcome": flight.get("outcome"), "duration_s": flight.get("duration_s"), "system": flight.get("system")}
+    summary = {"outcome": flight.get("outcome"), "duration_s": flight.get("duration_s"), "system": flight.get("system"),
+               "autopilots": flight.get("autopilots")}
     if recording.log is not None and flight.get("duration_s") is not None:
         summary.update(final_window_errors(recording.log, float(flight["duration_s"])))
     counts = recording.topic_counts

@@ -64,6 +64,7 @@ def test_the_mcap_holds_every_tlog_message_and_every_state_with_schemas(demo_run
     assert not fields_missing, fields_missing[:5]
     assert attachments == ["system.toml"]
     assert json.loads(metadata["flight"]["outcome"]) == "landed"
+    assert json.loads(metadata["flight"]["autopilots"]) == ["ideal", "ideal", "ideal"]
 
 
 def test_the_report_from_the_recording_alone_matches_the_summary_written_in_flight(demo_run, tmp_path):
