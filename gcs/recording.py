@@ -102,7 +102,7 @@ def _finite(value):
     return value
 
 
-def _mavlink_record(message) -> dict:
+def _mavlink_record(message) -> dict | None:
     if message.get_type() == "BAD_DATA":
         return None
     out = {}
