@@ -21,9 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.mavlink_link import UdpEndpoint, command_long, gcs_heartbeat, mavlink
-from sitl_plant.firmware.processes import ARDUCOPTER, PX4_DIR, SHARED, start_px4, stop as stop_processes
-
-COPTER_PARM = SHARED / "ardupilot" / "copter.parm"
+from sitl_plant.firmware.processes import ARDUCOPTER, COPTER_PARM, PX4_DIR, start_px4, stop as stop_processes
 
 ROLL_STEP_DEG = 20.0
 YAW_STEP_DEG = 90.0

@@ -16,7 +16,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[3] / "shared"
+# The firmware builds sit beside the checkout (../shared) unless SITL_SHARED_DIR names the
+# directory holding ardupilot/ and px4/ (a clone elsewhere, a CI runner's cache).
+SHARED_ENV = "SITL_SHARED_DIR"
+SHARED = Path(os.environ.get(SHARED_ENV) or Path(__file__).resolve().parents[3] / "shared")
 ARDUCOPTER = SHARED / "ardupilot" / "arducopter"
 COPTER_PARM = SHARED / "ardupilot" / "copter.parm"  # ArduPilot's Tools/autotest/default_params/copter.parm
 PX4_DIR = SHARED / "px4"
