@@ -66,6 +66,7 @@ class VehicleTelemetry:
     system_id: int
     address: tuple | None = None
     last_heartbeat_ns: int = 0
+    heartbeats: int = 0  # the autopilot's HEARTBEATs received: waits that a HEARTBEAT ends count them
     armed: bool = False
     custom_mode: int = -1
     autopilot: int = -1  # HEARTBEAT.autopilot (MAV_AUTOPILOT): who we are talking to
@@ -301,6 +302,7 @@ class VehicleLinks:
             if msg.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
                 return  # a camera or companion of the same system: its mode and arming are not the vehicle's
             v.last_heartbeat_ns = rx.arrival_ns
+            v.heartbeats += 1
             v.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             v.custom_mode = int(msg.custom_mode)
             v.autopilot = int(msg.autopilot)

@@ -122,7 +122,8 @@ class FakeVehicle(threading.Thread):
                 return self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
             if self.behaviour.get("refuse_mode"):
                 return self._ack(c, mavlink.MAV_RESULT_FAILED)
-            self.mode = int(msg.param2)
+            if not self.behaviour.get("accept_mode_only"):  # else: ACCEPTED, the HEARTBEAT never shows it
+                self.mode = int(msg.param2)
             self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
         elif c == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             if msg.param1 == 0.0:
@@ -213,6 +214,18 @@ def test_mode_refused_names_the_vehicle_and_nobody_arms(fleet):
     with pytest.raises(VehicleError, match="vehicle 2 refused to enter GUIDED_NOGPS: failed"):
         set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
     assert not v1.armed and not v2.armed
+
+
+def test_a_mode_accepted_but_never_shown_in_the_heartbeat_is_an_error_and_nobody_arms(fleet):
+    """gcs.autopilots.base.confirm_modes gives up after MODE_CONFIRM_HEARTBEATS HEARTBEATs without the
+    mode (counted, not timed: the fake vehicle sends five a second, so that is under a second)."""
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"accept_mode_only": True})])
+    start = time.monotonic()
+    with pytest.raises(VehicleError, match=r"vehicle 2 accepted GUIDED_NOGPS but its next 3 HEARTBEATs did not show it "
+                                           r"\(custom_mode 0x0\)"):
+        set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
+    assert time.monotonic() - start < 5.0  # three HEARTBEATs at 5 Hz, not a wall-clock wait
+    assert not v1.armed and not v2.armed and "arm" not in v1.log + v2.log
 
 
 def test_arming_refused_for_a_while_is_retried_all_or_none(fleet):

@@ -9,8 +9,12 @@ from protocol.mavlink_link import FORCE_ARM_MAGIC, mavlink
 
 from ..vehicles import VehicleError, VehicleLinks, VehicleTelemetry
 
-# A HEARTBEAT comes once a second: a mode change shows in one within about that.
-MODE_CONFIRM_S = 3.0
+# A HEARTBEAT comes once a second: a mode change shows in the next one. It is given up on after
+# MODE_CONFIRM_HEARTBEATS HEARTBEATs that do not show it, counted rather than timed: a loaded machine
+# or a lossy link (a CI run beside another flight: 3 s passed with 10 % loss and 20 ms delay) can
+# space them out. A vehicle that falls silent is given up on after MODE_CONFIRM_SILENCE_S.
+MODE_CONFIRM_HEARTBEATS = 3
+MODE_CONFIRM_SILENCE_S = 10.0
 
 
 @dataclass
@@ -69,7 +73,8 @@ class Autopilot:
     def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> "ModeChange":
         """DO_SET_MODE and its first ACK; :func:`confirm_modes` then waits for the HEARTBEAT's word for it."""
         result = links.command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *params)
-        return ModeChange(self, vid, what, result, links.vehicles[vid].acks[mavlink.MAV_CMD_DO_SET_MODE][1])
+        vehicle = links.vehicles[vid]
+        return ModeChange(self, vid, what, result, vehicle.acks[mavlink.MAV_CMD_DO_SET_MODE][1], vehicle.heartbeats)
 
 
 @dataclass
@@ -81,16 +86,18 @@ class ModeChange:
     what: str
     result: int
     ack_ns: int
+    heartbeats_at_ack: int  # the vehicle's HEARTBEAT count when its ACK was in
 
 
 def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
-    """Until every vehicle's HEARTBEAT shows the mode it accepted; VehicleError if one refused or is not
-    seen in it within MODE_CONFIRM_S. PX4 acknowledges a mode command twice (its MAVLink receiver ACCEPTED
-    at once, then the commander's own result, ``Commander::handle_command``), so an ACCEPTED alone is not
-    the mode. All vehicles wait together: a HEARTBEAT comes once a second, and one vehicle after another
-    would take a second each (a 12-vehicle set-up 12 s)."""
-    deadline = time.monotonic() + MODE_CONFIRM_S
+    """Until every vehicle's HEARTBEAT shows the mode it accepted; VehicleError if one refused, or its
+    next MODE_CONFIRM_HEARTBEATS HEARTBEATs do not show it, or it sends none for MODE_CONFIRM_SILENCE_S.
+    PX4 acknowledges a mode command twice (its MAVLink receiver ACCEPTED at once, then the commander's
+    own result, ``Commander::handle_command``), so an ACCEPTED alone is not the mode. All vehicles wait
+    together: a HEARTBEAT comes once a second, and one vehicle after another would take a second each
+    (a 12-vehicle set-up 12 s)."""
     waiting = list(changes)
+    last_heard = {c.vid: (links.vehicles[c.vid].heartbeats, time.monotonic()) for c in waiting}
     while True:
         for change in waiting:
             later = links.vehicles[change.vid].acks[mavlink.MAV_CMD_DO_SET_MODE]
@@ -102,10 +109,17 @@ def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
         waiting = [c for c in waiting if not c.autopilot.in_flying_mode(links.vehicles[c.vid])]
         if not waiting:
             return
-        if time.monotonic() > deadline:
-            c = waiting[0]
-            raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its HEARTBEAT did not show it within "
-                               f"{MODE_CONFIRM_S:g} s (custom_mode {links.vehicles[c.vid].custom_mode:#x})")
+        now = time.monotonic()
+        for c in waiting:
+            vehicle = links.vehicles[c.vid]
+            if vehicle.heartbeats != last_heard[c.vid][0]:
+                last_heard[c.vid] = (vehicle.heartbeats, now)
+            if vehicle.heartbeats - c.heartbeats_at_ack >= MODE_CONFIRM_HEARTBEATS:
+                raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its next {MODE_CONFIRM_HEARTBEATS} "
+                                   f"HEARTBEATs did not show it (custom_mode {vehicle.custom_mode:#x})")
+            if now - last_heard[c.vid][1] > MODE_CONFIRM_SILENCE_S:
+                raise VehicleError(f"vehicle {c.vid} accepted {c.what} but sent no HEARTBEAT for "
+                                   f"{MODE_CONFIRM_SILENCE_S:g} s after")
         links.service()
         time.sleep(0.005)
 
