@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,8 @@ class DemoConfig:
     trajectory: str = "figure8"    # or "hover": 0.5 m above the stand (gcs fly --trajectory)
     signing_key_file: str | None = None  # sign both ways with this key; real firmware is given it (SETUP_SIGNING)
     record_mcap: bool = True       # write run.mcap after the flight (about 3 s for a 20 s flight of three)
+    fly_options: dict = field(default_factory=dict)  # FlyConfig fields to override (gcs fly's options:
+                                   # stale_after_s, lost_after_s, land_wait_s, ...)
 
 
 def run_demo(config: DemoConfig) -> dict:
@@ -65,6 +67,7 @@ def run_demo(config: DemoConfig) -> dict:
         signing_key_file=config.signing_key_file,
         give_signing_key=config.signing_key_file is not None and "--firmware" in config.plant_args,
     )
+    fly_config = replace(fly_config, **config.fly_options)
     # No port is chosen free and handed on: the ground station binds its own UDP port first and
     # the plant is pointed at it, the vehicles bind any free port (the ground station learns them
     # from their packets), and Zenoh runs over a Unix socket in a directory of this run's own.

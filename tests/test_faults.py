@@ -127,7 +127,7 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
     assert summary["input_counters"]["dead_reckoning_cycles"] > 150
     assert tracking_errors(log, 7.0, 8.0).payload_position_max_m < 0.05  # recovered before the next fault
     flagged = [t for t, text in events if text.startswith("vehicle 2 stale")]
-    assert flagged and 8.0 <= flagged[0] <= 8.5, events
+    assert flagged and 8.19 <= flagged[0] <= 8.3, events  # --stale-after's default, 0.2 s
     assert any(text == "vehicle 2 fresh again" for _, text in events)
     # vehicle 2's own failsafe engaged once (its blackout), nobody's for the Zenoh loss
     assert summary["vehicle_setpoint_timeouts"] == [0, 1, 0]
@@ -136,20 +136,28 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
 
 
 def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
-    """Vehicle 2 silent from 4 s to 11 s: declared lost at 3 s, rank(P) of vehicles 1 and 3 is 5,
-    the payload is brought to a stop and held by the two left, vehicle 2 gets no setpoint again
-    (not even when its telemetry returns), and the flight still ends on the stand."""
-    summary, log = _fly(tmp_path, "lost", 14.0, "v2.blackout=4+7")
+    """Vehicle 2 silent from 4 s to 11 s, flown with ``--stale-after 0.5 --lost-after 4`` (not the
+    defaults, 0.2 and 3 s; the blackout test above holds the first): flagged stale 0.5 s after its
+    last data, declared lost 4 s after it, rank(P) of vehicles 1 and 3 is 5, the payload is brought to
+    a stop and held by the two left, vehicle 2 gets no setpoint again (not even when its telemetry
+    returns), and the flight still ends on the stand. (Lost at 6.0 s or 6.5 s, with --lost-after 2 or
+    2.5, the two left crash over the stand at the end: docs/faults.md.)"""
+    summary, log = _fly(tmp_path, "lost", 14.0, "v2.blackout=4+7",
+                        fly_options={"stale_after_s": 0.5, "lost_after_s": 4.0})
     [lost] = summary["lost_vehicles"]
     assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
-    assert 6.99 <= lost["at_s"] <= 7.5 and lost["action"].startswith("hold"), lost  # last data from 3.995 s
+    assert 7.99 <= lost["at_s"] <= 8.5 and lost["action"].startswith("hold"), lost  # last data from 3.995 s
+    flagged = [t for t, text in summary["input_events"] if text.startswith("vehicle 2 stale")]
+    assert flagged and 4.49 <= flagged[0] <= 4.7, summary["input_events"]
     events = [text for _, text in summary["input_events"]]
     assert any("LOST" in text and "rank(P) = 5 < 6" in text for text in events), events
     assert any("not rejoined" in text for text in events), events
     plant = json.loads((tmp_path / "lost" / "plant_stats.json").read_text())
     assert plant["vehicles"][1]["setpoints_accepted"] <= 4.0 * 200 + 5  # none after the blackout began
     assert summary["outcome"] == "landed"
-    hold = log.t >= 13.0
+    hold = log.t >= 13.5  # 5.5 s after the loss
     hold &= log.t < 14.0
     error = np.linalg.norm(log.x0[hold] - log.x0_des[hold], axis=1)
-    assert error.max() < 0.45, error.max()  # held near the stop point (no integral on the unknown link before)
+    # held near the stop point and closing on it (no integral on the unknown link before); measured
+    # 0.375 m falling to 0.29 m (2026-12-23)
+    assert error.max() < 0.45 and error[-1] < error[0], error
