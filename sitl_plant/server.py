@@ -191,8 +191,14 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             for fleet in self.firmware_fleets:  # each instance booted on the stand before we are ready
                 fleet.start(self._sensors_at_rest, self._stop)
             self._session = session
-            self._pub_payload = session.declare_publisher(keys.payload, congestion_control=zenoh.CongestionControl.DROP, express=True)
-            self._pub_links = session.declare_publisher(keys.links, congestion_control=zenoh.CongestionControl.DROP, express=True)
+            # In real time a late sample is worth less than a stalled plant: DROP (after about 1 ms of
+            # back-pressure). In lockstep the plant waits for the ground controller anyway, and a
+            # dropped sample costs it the lockstep input wait (0.5 s) and an exact run: a cold-cache
+            # lockstep demo in a CI run lost 2 of 5000 payload samples so, each answered 503 ms late
+            # from dead reckoning (0.39 mm RMS instead of 0.131). BLOCK there.
+            congestion = zenoh.CongestionControl.BLOCK if cfg.lockstep else zenoh.CongestionControl.DROP
+            self._pub_payload = session.declare_publisher(keys.payload, congestion_control=congestion, express=True)
+            self._pub_links = session.declare_publisher(keys.links, congestion_control=congestion, express=True)
             receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
             receiver.start()
             # Said before the token goes up: whoever sees the plant ready can read where its vehicles are
