@@ -66,6 +66,23 @@ def test_lockstep_demo_meets_the_tracking_thresholds(lockstep_demo):
         assert key in states and len(states[key]) == len(states["t"]), key
 
 
+def test_the_lockstep_flight_over_the_wire_gives_the_in_process_errors_to_three_digits(lockstep_demo):
+    """README's claim: the same law and plant with nothing between them (bench.closed_loop.simulate,
+    the demo's closed-loop feed-forward, the paper's start) fly the same errors; the MAVLink float32
+    fields and the Zenoh samples cost nothing at this precision. Measured 2026-12-23: 1.3081e-4 m in
+    process, 1.308e-4 m over the wire (DEMO_MEASURED)."""
+    from bench.closed_loop import paper_initial_state, simulate
+    from gcs.metrics import tracking_errors
+    from gcs.trajectory import figure_eight
+
+    _, summary = lockstep_demo
+    in_process = tracking_errors(simulate(SYSTEM, figure_eight(), paper_initial_state(SYSTEM), 20.0,
+                                          feedforward="closed_loop").log, 10.0, 20.0).as_dict()
+    for name in ("payload_position_rms_m", "payload_attitude_error_max", "link_direction_error_max",
+                 "vehicle_attitude_error_max", "min_tension_n"):
+        assert summary[name] == pytest.approx(in_process[name], rel=5e-3), (name, summary[name], in_process[name])
+
+
 def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
     from pymavlink import mavutil
 
