@@ -367,7 +367,7 @@ class Controller:
         """
         if self.backend == "compiled":
             return self._kernel.update(t, state, reference, feedforward, self.allocation_bias(lost_link_forces))
-        s, k = self.system, self.gains
+        s = self.system
         m, ml = s.vehicle_mass, self._ml
         R0, W0 = state.R0, state.Omega0
         q = state.q

@@ -41,8 +41,6 @@ class GroundStation:
     """
 
     def __init__(self, config: FlyConfig):
-        import zenoh
-
         self.config = config
         s = config.system
         self.tlog = TlogWriter(config.tlog_path) if config.tlog_path else None

@@ -265,7 +265,6 @@ def _advance(x0, v0, R0, W0, q, omega, R, Om, slope, h):
 @njit(cache=True)
 def step(x0, v0, R0, W0, q, omega, R, Om, thrust, moment, dt, m0, g, J0, attach, m, l, Jv, Jv_inv):
     """One RKMK4 step (:func:`sitl_plant.integrator.step`); returns the new state's arrays."""
-    n = q.shape[0]
     none = np.empty(0)
     k1 = _slope(x0, v0, R0, W0, q, omega, R, Om, thrust, moment, none, False, m0, g, J0, attach, m, l, Jv, Jv_inv)
     s = _advance(x0, v0, R0, W0, q, omega, R, Om, k1, 0.5 * dt)

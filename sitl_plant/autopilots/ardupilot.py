@@ -51,10 +51,7 @@ from protocol.mavlink_link import (
 )
 
 from . import ardupilot_kernel as k
-from .base import (
-    ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, STREAMED, SYS_STATUS_ID,
-    SYSTEM_TIME_ID, Autopilot, Fleet, Setpoint, param_name, param_value,
-)
+from .base import HEARTBEAT_ID, STREAMED, Autopilot, Fleet, Setpoint, param_name, param_value
 from . import rotations
 from ..clock import BootClock
 from ..motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces

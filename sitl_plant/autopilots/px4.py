@@ -55,7 +55,7 @@ import numpy as np
 
 from protocol.geometry import quaternion_to_rotation
 from protocol.mavlink_link import (
-    ALL_RATES, FORCE_ARM_MAGIC, IGNORE_ATTITUDE, IGNORE_THROTTLE, PX4_MAIN_MODES, mavlink, px4_custom_mode,
+    FORCE_ARM_MAGIC, IGNORE_ATTITUDE, IGNORE_THROTTLE, PX4_MAIN_MODES, mavlink, px4_custom_mode,
     px4_main_mode, statustext_chunks,
 )
 
