@@ -194,6 +194,19 @@ class UdpEndpoint(MavlinkTransport):
         self.sock.close()
 
 
+def waiting_datagrams(sock: socket.socket, limit: int | None = None):
+    """The datagrams waiting on a non-blocking UDP socket, as ``(data, address)``, at most ``limit``.
+    Ends at the first error as well as when none is left (BlockingIOError): a closed socket or
+    loopback's ICMP "port unreachable" must not end the caller's receive loop."""
+    taken = 0
+    while limit is None or taken < limit:
+        try:
+            yield sock.recvfrom(65536)
+        except OSError:
+            return
+        taken += 1
+
+
 def new_parser() -> mavlink.MAVLink:
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True

@@ -14,6 +14,8 @@ import queue
 import select
 import time
 
+from protocol.mavlink_link import waiting_datagrams
+
 # Bounded work under a flood of datagrams (ours are a dozen per tick): the receiving thread reads at
 # most RECEIVE_BURST from a socket before the next, queues at most INBOX_LIMIT, and the main loop
 # handles at most INBOX_PER_CALL between two physics steps.
@@ -40,13 +42,8 @@ class MessageRouting:
                 return
             for sock in ready:
                 i, from_firmware = socks[sock]
-                for _ in range(RECEIVE_BURST):  # then the next socket: a flood on one cannot starve the others
-                    try:
-                        data, address = sock.recvfrom(65536)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        break
+                # at most RECEIVE_BURST, then the next socket: a flood on one cannot starve the others
+                for data, address in waiting_datagrams(sock, RECEIVE_BURST):
                     item = (i, data, address, time.monotonic_ns(), from_firmware)
                     if from_firmware or address == self.vehicles[i].gcs_address:
                         self._inbox_trusted.put(item)

@@ -273,6 +273,26 @@ def test_a_udp_port_already_bound_is_refused_by_name():
         first.sock.close()
 
 
+def test_waiting_datagrams_takes_what_is_waiting_up_to_the_limit_and_ends_on_errors():
+    import socket
+
+    from protocol.mavlink_link import waiting_datagrams
+
+    # A datagram socket pair: what is sent is waiting at once (UDP on loopback is almost, not surely, so).
+    receiver, sender = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        receiver.setblocking(False)
+        for k in range(5):
+            sender.send(bytes([k]))
+        first, rest = list(waiting_datagrams(receiver, 3)), list(waiting_datagrams(receiver))
+        assert [d for d, _ in first] == [b"\x00", b"\x01", b"\x02"] and [d for d, _ in rest] == [b"\x03", b"\x04"]
+        assert list(waiting_datagrams(receiver)) == []  # none left: BlockingIOError ends it
+    finally:
+        receiver.close()
+        sender.close()
+    assert list(waiting_datagrams(receiver)) == []  # a closed socket: OSError ends it, nothing raised
+
+
 def test_free_udp_ports_are_distinct():
     from .sitl_helpers import free_udp_ports
 

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
-from protocol.mavlink_link import mavlink
+from protocol.mavlink_link import mavlink, waiting_datagrams
 
 from ..autopilots.base import Autopilot, Fleet, Setpoint
 from ..clock import BootClock
@@ -204,13 +204,7 @@ class FirmwareFleet(Fleet):
     def _drain_telemetry(self) -> None:
         """Read the firmwares' MAVLink ourselves (before the plant's receiver runs): their HEARTBEATs."""
         for row, sock in enumerate(self.telemetry):
-            while True:
-                try:
-                    data, address = sock.recvfrom(65536)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:
-                    break
+            for data, address in waiting_datagrams(sock):
                 self.firmware_address[row] = address
                 if self.autopilots[row].from_firmware(data):
                     self._heard[row] = True
