@@ -194,7 +194,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             # In real time a late sample is worth less than a stalled plant: DROP (after about 1 ms of
             # back-pressure). In lockstep the plant waits for the ground controller anyway, and a
             # dropped sample costs it the lockstep input wait (0.5 s) and an exact run: a cold-cache
-            # lockstep demo in a CI run lost 2 of 5000 payload samples so, each answered 503 ms late
+            # lockstep demo in a test run on two workers lost 2 of 5000 payload samples so, each answered 503 ms late
             # from dead reckoning (0.39 mm RMS instead of 0.131). BLOCK there.
             congestion = zenoh.CongestionControl.BLOCK if cfg.lockstep else zenoh.CongestionControl.DROP
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=congestion, express=True)
