@@ -24,11 +24,8 @@ $(TEST_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --no-compile --no-deps 'MAVProxy>=1.8'
 	touch $(TEST_STAMP)
 
-# Lockstep flights and unit tests on two workers (the cores), then the tests judged on the wall clock
-# alone: beside another flight those miss their real-time marks (docs/performance.md, "The suite").
 test: $(TEST_STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadgroup -m "not realtime"
-	$(PY) -m pytest -q -m realtime
+	$(PY) -m pytest -q
 
 bench: $(STAMP)
 	$(PY) -m bench.timing

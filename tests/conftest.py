@@ -45,31 +45,11 @@ def untracked_files() -> set[str] | None:
     return {line[3:] for line in out.stdout.splitlines() if line.startswith("?? ")}
 
 
-# -- two workers (make test: pytest -n 2 --dist loadgroup -m "not realtime", then -m realtime) ---
-# The tests sharing the cold demo run on one worker, so it is flown once; so do the real firmwares,
-# whose instances take fixed ports by their instance number (two fleets at once would collide).
-# Tests marked ``realtime`` are judged on the wall clock and run alone, in a second session.
-
-def pytest_collection_modifyitems(config, items):
-    for item in items:
-        if "cold_lockstep_demo" in item.fixturenames:
-            item.add_marker(pytest.mark.xdist_group("cold_demo"))
-        elif item.module.__name__.rsplit(".", 1)[-1] in ("test_firmware_in_the_loop", "test_firmware_truth") \
-                or "real_arducopter" in item.name:
-            item.add_marker(pytest.mark.xdist_group("firmware"))
-
-
-def _is_xdist_worker(config) -> bool:
-    return hasattr(config, "workerinput")
-
-
 def pytest_sessionstart(session):
     session.config._untracked_at_start = untracked_files()
 
 
 def pytest_sessionfinish(session, exitstatus):
-    if _is_xdist_worker(session.config):
-        return  # the controller looks, once every worker is done
     before = getattr(session.config, "_untracked_at_start", None)
     after = untracked_files()
     if before is None or after is None:

@@ -8,9 +8,6 @@ import pytest
 from gcs.claim import VehiclesTaken, VehicleClaim
 from protocol import zenoh_link
 
-# On the wall clock: run alone, after the parallel part of the suite (Makefile, tests/conftest.py).
-pytestmark = pytest.mark.realtime
-
 PREFIX = "claim_test"
 
 

@@ -30,9 +30,6 @@ from protocol.mavlink_link import StreamCounters, StreamDecoder, UdpEndpoint, ma
 from protocol.system import load_system, system_from_dict
 from tests.test_setup import FakeVehicle
 
-# On the wall clock: run alone, after the parallel part of the suite (Makefile, tests/conftest.py).
-pytestmark = pytest.mark.realtime
-
 AP = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
 LEVEL = np.eye(3)
 TIMEOUT_S = 5.0

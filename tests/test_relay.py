@@ -17,9 +17,6 @@ from protocol.relay import Relay, RelayConfig, main, mavlink_system_id
 
 from .sitl_helpers import free_udp_port, running_plant
 
-# On the wall clock: run alone, after the parallel part of the suite (Makefile, tests/conftest.py).
-pytestmark = pytest.mark.realtime
-
 
 def _heartbeat(system_id: int) -> bytes:
     mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=1)

@@ -247,7 +247,6 @@ def test_the_real_arducopter_takes_the_key_flies_signed_and_rejects_what_the_pla
 # -- Zenoh -----------------------------------------------------------------------------------------
 
 
-@pytest.mark.realtime
 def test_zenoh_samples_malformed_or_from_a_second_publisher_are_counted_and_dropped(tmp_path):
     """The ground station's subscriber with two publishers on the plant's keys: the plant, and another
     session putting garbage, a wrong layout version, and valid samples (stamped with its own session,
@@ -347,7 +346,6 @@ def _documented_config(name: str, directory: Path, port: int, **replace) -> Path
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed: no certificates to make")
-@pytest.mark.realtime
 def test_zenoh_with_the_documented_tls_and_password_configuration(tmp_path):
     """The plant with docs/zenoh/plant.json5: a ground station with docs/zenoh/gcs.json5 gets its
     samples and presence; one with the wrong password, one with a certificate of another CA, and one

@@ -22,9 +22,6 @@ from protocol.mavlink_link import (
     ALL_RATES, FORCE_ARM_MAGIC, GUIDED_NOGPS, PX4_OFFBOARD, UdpEndpoint, mavlink, px4_custom_mode,
 )
 
-# On the wall clock: run alone, after the parallel part of the suite (Makefile, tests/conftest.py).
-pytestmark = pytest.mark.realtime
-
 
 class FakeVehicle(threading.Thread):
     """One vehicle: HEARTBEAT at 5 Hz, ATTITUDE_QUATERNION once asked, the answers the tests need."""

@@ -148,7 +148,6 @@ def guided_nogps(links, vid):
                   what="enter GUIDED_NOGPS")
 
 
-@pytest.mark.realtime
 def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
@@ -169,7 +168,6 @@ def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
     assert stats["flight_started_s"] is None  # vehicles 2 and 3 never joined: still on the stand
 
 
-@pytest.mark.realtime
 def test_malformed_setpoints_and_datagrams_are_counted_and_dropped(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
@@ -212,7 +210,6 @@ def _stream(links, ids, seconds, throttle=HOVER_THROTTLE, until=None):
         pump(links, 0.02)
 
 
-@pytest.mark.realtime
 def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
     with running_plant(tmp_path, "--ground", "100") as plant:
         links = connect(plant)
@@ -236,7 +233,6 @@ def test_setpoint_timeout_levels_the_vehicle_and_it_recovers(tmp_path):
     assert stats["flight_started_s"] is not None
 
 
-@pytest.mark.realtime
 def test_ground_contact_ends_the_flight_as_a_crash(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)
@@ -254,7 +250,6 @@ def test_ground_contact_ends_the_flight_as_a_crash(tmp_path):
     assert stats["flight_ended_s"] - stats["flight_started_s"] < 0.5
 
 
-@pytest.mark.realtime
 def test_payload_and_link_states_over_zenoh(tmp_path):
     with running_plant(tmp_path) as plant:
         with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
@@ -285,7 +280,6 @@ def test_payload_and_link_states_over_zenoh(tmp_path):
     np.testing.assert_allclose(links.q, np.tile([0, 0, 1.0], (3, 1)))
 
 
-@pytest.mark.realtime
 def test_fly_names_what_is_missing(tmp_path):
     config = FlyConfig(system=SYSTEM, bind=("127.0.0.1", 0), zenoh_connect=(f"unixsock-stream/{tmp_path / 'none.sock'}",),
                        connect_timeout_s=1.0, progress=False)
@@ -296,7 +290,6 @@ def test_fly_names_what_is_missing(tmp_path):
     assert "payload_sitl/payload" in text and "payload_sitl/links" in text
 
 
-@pytest.mark.realtime
 def test_mavproxy_detects_every_vehicle(tmp_path):
     mavproxy = Path(sys.executable).with_name("mavproxy.py")
     if not mavproxy.exists():
@@ -329,7 +322,6 @@ def _run_mavproxy(mavproxy, plant, cwd) -> str:
 
 
 
-@pytest.mark.realtime
 def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
     """`--autopilot ideal,ardupilot,px4`: one plant, three personalities, each answering as its own."""
     with running_plant(tmp_path, "--autopilot", "ideal,ardupilot,px4") as plant:
@@ -353,7 +345,6 @@ def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
     assert stats["vehicles"][2]["nav_state"] == [4, 3]  # PX4 refused main mode 20: still AUTO_LOITER
 
 
-@pytest.mark.realtime
 def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not_needed(tmp_path):
     """Ctrl-C in flight ends the trajectory there and flies the payload back to its stand (disarming
     in the air would drop it); the plant reports it landed, not crashed."""

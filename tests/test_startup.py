@@ -94,7 +94,6 @@ def _config(**kw) -> FlyConfig:
     return FlyConfig(system=SYSTEM, progress=False, **kw)
 
 
-@pytest.mark.realtime
 def test_the_connect_wait_goes_on_while_the_plant_says_it_is_starting():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=1.0)
@@ -103,7 +102,6 @@ def test_the_connect_wait_goes_on_while_the_plant_says_it_is_starting():
     assert time.monotonic() - started >= 1.0  # five connect timeouts' worth, and no error
 
 
-@pytest.mark.realtime
 def test_a_plant_this_process_started_is_waited_for_until_it_is_ready():
     # No token at all yet (its Zenoh link is still coming up): the process is known to be starting.
     links = FakeLinks()
@@ -112,7 +110,6 @@ def test_a_plant_this_process_started_is_waited_for_until_it_is_ready():
     assert links.heard
 
 
-@pytest.mark.realtime
 def test_without_a_starting_plant_the_connect_timeout_still_ends_the_wait():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=60.0, announces=False)
@@ -123,7 +120,6 @@ def test_without_a_starting_plant_the_connect_timeout_still_ends_the_wait():
     assert "no plant on Zenoh either (no liveliness token payload_sitl/alive" in text
 
 
-@pytest.mark.realtime
 def test_a_plant_that_exits_ends_the_wait_at_once_with_its_reason():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=60.0)
@@ -134,7 +130,6 @@ def test_a_plant_that_exits_ends_the_wait_at_once_with_its_reason():
     assert time.monotonic() - started < 5.0
 
 
-@pytest.mark.realtime
 def test_a_plant_that_never_gets_ready_is_given_up_after_the_startup_timeout():
     links = FakeLinks()
     inputs = FakeInputs(links, starting_s=60.0)
