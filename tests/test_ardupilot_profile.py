@@ -16,10 +16,11 @@ from bench.profile_steps import AP_SITL_QUAD, FreeFlight, copter_parm_overrides
 from protocol.mavlink_link import mavlink
 from sitl_plant.autopilots import ardupilot_kernel as k
 from sitl_plant.firmware import COPTER_PARM
+from sitl_plant.firmware.processes import SHARED_ENV
 
 # The vehicle flies with ArduPilot SITL's own parameter file, which lives with the firmware build.
 pytestmark = pytest.mark.skipif(not COPTER_PARM.exists(), reason=f"no ArduPilot SITL parameter file at {COPTER_PARM} "
-                                f"(set SITL_SHARED_DIR to the directory holding ardupilot/ and px4/)")
+                                f"(set {SHARED_ENV} to the directory holding ardupilot/ and px4/)")
 
 ARM, SET_MODE, INTERVAL = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE,
                            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL)

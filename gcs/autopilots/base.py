@@ -97,7 +97,7 @@ def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
     together: a HEARTBEAT comes once a second, and one vehicle after another would take a second each
     (a 12-vehicle set-up 12 s)."""
     waiting = list(changes)
-    last_heard = {c.vid: (links.vehicles[c.vid].heartbeats, time.monotonic()) for c in waiting}
+    started_ns = time.monotonic_ns()
     while True:
         for change in waiting:
             later = links.vehicles[change.vid].acks[mavlink.MAV_CMD_DO_SET_MODE]
@@ -109,15 +109,13 @@ def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
         waiting = [c for c in waiting if not c.autopilot.in_flying_mode(links.vehicles[c.vid])]
         if not waiting:
             return
-        now = time.monotonic()
+        now_ns = time.monotonic_ns()
         for c in waiting:
             vehicle = links.vehicles[c.vid]
-            if vehicle.heartbeats != last_heard[c.vid][0]:
-                last_heard[c.vid] = (vehicle.heartbeats, now)
             if vehicle.heartbeats - c.heartbeats_at_ack >= MODE_CONFIRM_HEARTBEATS:
                 raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its next {MODE_CONFIRM_HEARTBEATS} "
                                    f"HEARTBEATs did not show it (custom_mode {vehicle.custom_mode:#x})")
-            if now - last_heard[c.vid][1] > MODE_CONFIRM_SILENCE_S:
+            if now_ns - max(vehicle.last_heartbeat_ns, started_ns) > MODE_CONFIRM_SILENCE_S * 1e9:
                 raise VehicleError(f"vehicle {c.vid} accepted {c.what} but sent no HEARTBEAT for "
                                    f"{MODE_CONFIRM_SILENCE_S:g} s after")
         links.service()
