@@ -56,6 +56,7 @@ class Plant:
     zenoh_endpoint: str
     stats_file: Path
     log_file: Path
+    links: VehicleLinks | None = None  # the ground station's link, bound before the plant was started
 
     def stats(self) -> dict:
         return json.loads(self.stats_file.read_text())
@@ -68,21 +69,36 @@ class Plant:
 
 
 @contextlib.contextmanager
-def running_plant(tmp_path: Path, *args: str, n: int = 3):
-    """A ``sitl-plant`` process, yielded once it says it is ready (its Zenoh liveliness token)."""
-    gcs_port = free_udp_port()
+def running_plant(tmp_path: Path, *args: str, n: int = 3, bind_ground_station: bool = True,
+                  gcs_port: int | None = None):
+    """A ``sitl-plant`` process, yielded once it says it is ready (its Zenoh liveliness token).
+
+    The plant sends to the ground station's port. By default that port is bound first, here, as
+    ``plant.links`` (a :class:`VehicleLinks` on port 0, the port read back; :func:`connect` takes
+    it): nothing can take the port between its choice and its bind. ``bind_ground_station=False``
+    is for a test that hands ``plant.gcs_port`` to another program that binds it itself (``gcs
+    fly``, MAVProxy, the relay): the port is then probed free, and the window is that program's start.
+    ``gcs_port``: the port of a socket the test already holds bound (no link is made here).
+    """
+    links = VehicleLinks(range(1, n + 1), ("127.0.0.1", 0)) if bind_ground_station and gcs_port is None else None
+    if gcs_port is None:
+        gcs_port = links.endpoint.address[1] if links is not None else free_udp_port()
     endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
     stats = tmp_path / "plant_stats.json"
     log = tmp_path / "plant.log"
     cmd = plant_command(f"127.0.0.1:{gcs_port}", stats, "--zenoh-listen", endpoint, *args, n=n)
-    with open(log, "w") as out:
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
-    plant = Plant(proc, gcs_port, None, endpoint, stats, log)
     try:
-        _wait_until_ready(plant)
-        yield plant
+        with open(log, "w") as out:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
+        plant = Plant(proc, gcs_port, None, endpoint, stats, log, links)
+        try:
+            _wait_until_ready(plant)
+            yield plant
+        finally:
+            stop_plant(proc, timeout_s=15)
     finally:
-        stop_plant(proc, timeout_s=15)
+        if links is not None:
+            links.close()
 
 
 def plant_command(gcs: str, stats: Path, *args: str, n: int = 3) -> list[str]:
@@ -110,9 +126,11 @@ def _wait_until_ready(plant: Plant) -> None:
             presence.close()
 
 
-def connect(plant: Plant, ids=(1, 2, 3), timeout_s: float = 10.0) -> VehicleLinks:
-    """A ground-station link bound to the plant's GCS port, with every vehicle heard from."""
-    links = VehicleLinks(ids, ("127.0.0.1", plant.gcs_port))
+def connect(plant: Plant, timeout_s: float = 10.0) -> VehicleLinks:
+    """The ground station's link (:attr:`Plant.links`, bound before the plant started), once every
+    vehicle has been heard from."""
+    links = plant.links
+    assert links is not None, "running_plant(..., bind_ground_station=False) has no link of its own to connect"
     deadline = time.monotonic() + timeout_s
     while links.missing_heartbeats():
         if time.monotonic() > deadline:

@@ -99,10 +99,8 @@ def test_a_mixed_fleet_of_ardupilot_px4_and_an_emulated_vehicle(tmp_path):
     """One plant, three autopilots: each vehicle's HEARTBEAT comes from its own (MAV_AUTOPILOT_*)."""
     gs = UdpEndpoint(("127.0.0.1", 0), 255, 190)
     try:
-        with running_plant(tmp_path, "--firmware", "ardupilot,px4,emulated", "--autopilot", "ardupilot") as plant:
-            # the plant was pointed at its own chosen port; listen there instead
-            gs.close()
-            gs = UdpEndpoint(("127.0.0.1", plant.gcs_port), 255, 190)
+        with running_plant(tmp_path, "--firmware", "ardupilot,px4,emulated", "--autopilot", "ardupilot",
+                           gcs_port=gs.address[1]) as plant:
             seen = {}
             deadline = time.monotonic() + 30
             while len(seen) < 3 and time.monotonic() < deadline:

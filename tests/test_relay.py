@@ -101,7 +101,7 @@ def test_relay_rejects_zenoh_keys_and_bad_specs(capsys):
 def test_gcs_flies_the_plant_through_the_relay_in_real_time(tmp_path):
     """sitl-plant -> impair-relay (10 ms each way) -> gcs fly: the loop latency the plant measures
     holds the uplink delay, the flight ends on the stand, and the relay counted every vehicle."""
-    with running_plant(tmp_path) as plant:
+    with running_plant(tmp_path, bind_ground_station=False) as plant:  # the relay binds it
         fly_port = free_udp_port()
         stats_file = tmp_path / "relay.json"
         relay = subprocess.Popen([sys.executable, "-m", "protocol.relay", "--listen", f"127.0.0.1:{plant.gcs_port}",

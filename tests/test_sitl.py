@@ -294,7 +294,7 @@ def test_mavproxy_detects_every_vehicle(tmp_path):
     mavproxy = Path(sys.executable).with_name("mavproxy.py")
     if not mavproxy.exists():
         pytest.skip("MAVProxy is not installed in this environment (pip install MAVProxy)")
-    with running_plant(tmp_path) as plant:
+    with running_plant(tmp_path, bind_ground_station=False) as plant:  # MAVProxy binds it (udpin)
         out = _run_mavproxy(mavproxy, plant, tmp_path)
     for vid in (1, 2, 3):
         assert f"Detected vehicle {vid}:1" in out, out
@@ -348,7 +348,7 @@ def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
 def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not_needed(tmp_path):
     """Ctrl-C in flight ends the trajectory there and flies the payload back to its stand (disarming
     in the air would drop it); the plant reports it landed, not crashed."""
-    with running_plant(tmp_path) as plant:
+    with running_plant(tmp_path, bind_ground_station=False) as plant:  # gcs fly binds it (--bind)
         fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{plant.gcs_port}",
                    "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "figure8", "--duration", "60", "-q",
                    "--summary", str(tmp_path / "fly.json"), "--mcap", str(tmp_path / "fly.mcap")]
