@@ -117,8 +117,14 @@ def test_duplicates_and_reordering_never_move_the_state_backwards(tmp_path):
 def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_path):
     """One flight, two faults: the payload and link samples lost for 1 s from 4 s (dead reckoning
     spans it; no vehicle misses a setpoint), then vehicle 2's MAVLink cut both ways for 2 s from 8 s
-    (flagged stale, its own failsafe engages, the others' do not; fresh again after)."""
-    summary, log = _fly(tmp_path, "faults", 15.0, "zenoh.blackout=4+1,v2.blackout=8+2")
+    (flagged stale, its own failsafe engages, the others' do not; fresh again after).
+
+    Flown with ``--max-input-age 1.2`` (not the default 1.5 s; longer than the payload's 1 s gap, so
+    that gap withholds nothing): vehicle 2 gets no setpoint computed from its data once that is
+    1.2 s old, and gets them again with its first fresh telemetry; vehicles 1 and 3 get one every tick.
+    """
+    summary, log = _fly(tmp_path, "faults", 15.0, "zenoh.blackout=4+1,v2.blackout=8+2",
+                        fly_options=dict(max_input_age_s=1.2))
     assert summary["outcome"] == "landed"  # no crash, every process alive to the end
     events = summary["input_events"]
     stale = [t for t, text in events if text.startswith("payload stale")]
@@ -133,6 +139,38 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
     assert summary["vehicle_setpoint_timeouts"] == [0, 1, 0]
     after = tracking_errors(log, 14.0, 15.0)  # within 5 s of the blackout's end
     assert after.payload_position_max_m < 0.05, after
+    # --max-input-age, from the tlog: the stamps (time_boot_ms, the vehicle's clock) of what vehicle 2
+    # sent last before its blackout and first after it, and of the setpoints around that gap.
+    telemetry, setpoints = _stamps(tmp_path / "faults" / "telemetry.tlog")
+    last_heard, heard_again = _widest_gap(telemetry[2])
+    assert 1990 <= heard_again - last_heard <= 2010, (last_heard, heard_again)  # the 2 s blackout
+    last_sent, sent_again = _widest_gap(setpoints[2])
+    assert 1190 <= last_sent - last_heard <= 1200, (last_heard, last_sent)  # withheld once 1.2 s old
+    assert 0 <= sent_again - heard_again <= 5, (heard_again, sent_again)  # back with the fresh data
+    for vid in (1, 3):  # on clocks of their own (offsets of minutes): no gap at all, blackouts or not
+        assert np.diff(np.unique(setpoints[vid])).max() < 10, vid  # ticks 5 ms apart (6 with drift)
+
+
+def _stamps(tlog) -> tuple[dict, dict]:
+    """``time_boot_ms`` of every ATTITUDE_QUATERNION received, by vehicle, and of every
+    SET_ATTITUDE_TARGET sent, by the vehicle it was sent to (each on that vehicle's clock)."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog))
+    telemetry, setpoints = {}, {}
+    while (msg := log.recv_match(type=["ATTITUDE_QUATERNION", "SET_ATTITUDE_TARGET"])) is not None:
+        if msg.get_type() == "ATTITUDE_QUATERNION":
+            telemetry.setdefault(msg.get_srcSystem(), []).append(msg.time_boot_ms)
+        else:
+            setpoints.setdefault(msg.target_system, []).append(msg.time_boot_ms)
+    return telemetry, setpoints
+
+
+def _widest_gap(stamps) -> tuple[int, int]:
+    """The two stamps either side of the longest gap between consecutive (sorted, distinct) stamps."""
+    ms = np.unique(stamps)
+    i = int(np.argmax(np.diff(ms)))
+    return int(ms[i]), int(ms[i + 1])
 
 
 def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
