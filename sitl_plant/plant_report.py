@@ -38,6 +38,7 @@ class PlantReport:
             "slack_events": self.slack_events.tolist(),
             "latency_ms": {
                 "count": int(lat.size),
+                "min": float(lat.min()) if lat.size else None,  # a link's fixed delay shows here, whatever the load
                 "p50": float(np.percentile(lat, 50)) if lat.size else None,
                 "p99": float(np.percentile(lat, 99)) if lat.size else None,
                 "max": float(lat.max()) if lat.size else None,
