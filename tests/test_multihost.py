@@ -2,9 +2,10 @@
 network host of its own (network namespaces on a bridge, tests/netns.py), plant and ground
 controller Zenoh clients of the router, MAVLink straight between their hosts.
 
-Two flights: the figure-eight in lockstep, tracked as on one host, while a second ``gcs fly``
-against the same vehicles is refused; and one, also in lockstep, whose router is restarted
-mid-flight (the plant holds its clock through the gap, so the vehicles' own failsafe is not reached).
+Three flights: the figure-eight in lockstep, tracked as on one host, while a second ``gcs fly``
+against the same vehicles is refused; and two whose router is restarted mid-flight, in lockstep
+(the plant holds its clock through the gap) and in real time (the ground controller dead-reckons
+through it).
 """
 
 from __future__ import annotations
@@ -138,19 +139,17 @@ def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused
 RESTART_FLIGHT_S = 12.0
 
 
-def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_path):
-    """12 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
-    started again. The ground controller flags the plant's token gone and back (input events,
-    ``zenoh_presence_losses``), the clients reconnect by themselves, the flight goes on and lands;
-    the times and the error after are printed. In lockstep the plant holds its clock while no
-    setpoint comes, so the gap costs little simulated time; a real-time flight here (2 cores shared
-    with other runs) crashed at take-off before any restart, and is left out (docs/deployment.md)."""
+def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, list, list, FlightLog, str]:
+    """A 12 s figure-eight whose router is stopped (SIGTERM), 3 s of wall time into the flight, and
+    started again. Checks what holds in either mode (``gcs fly`` exits 0, both sides say landed, the
+    plant's token flagged gone once and back once) and returns the summary, the plant's stats, the
+    times gone and back, the ground controller's log, and a line of figures to print."""
     began = time.monotonic()
     procs = Processes(tmp_path)
     try:
         router = _router(procs, net["router"])
-        plant, plant_log = _plant(procs, net, tmp_path, *MODE)
-        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", f"{RESTART_FLIGHT_S:g}", *MODE))
+        plant, plant_log = _plant(procs, net, tmp_path, *mode)
+        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", f"{RESTART_FLIGHT_S:g}", *mode))
         _wait_for_line(plant, plant_log, "flight started", PLANT_STARTUP_TIMEOUT_S)
         time.sleep(3.0)
         down = time.monotonic()
@@ -170,15 +169,44 @@ def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_p
     gone = [t for t, text in events if text.startswith("Zenoh: plant's liveliness token gone")]
     back = [t for t, text in events if text.startswith("Zenoh: plant present again")]
     assert len(gone) == 1 and len(back) == 1 and gone[0] <= back[0], events
-    log = FlightLog.load_npz(tmp_path / "gcs.npz")
-    after = tracking_errors(log, back[0] + 1.0, RESTART_FLIGHT_S)
-    timeouts = [v["setpoint_timeouts"] for v in stats["vehicles"]]
-    print(f"\nrouter restart: {stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; "
-          f"plant's token gone at flight time {gone[0]:.3f} s, back at {back[0]:.3f} s (lockstep: the plant held "
-          f"its clock meanwhile); events {[text for _, text in events]}; lockstep timeouts "
-          f"{stats['lockstep_timeouts']}, vehicle setpoint timeouts {timeouts}; error after "
-          f"[{back[0] + 1.0:.1f}, {RESTART_FLIGHT_S:g}] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, max "
-          f"{after.payload_position_max_m * 1e3:.2f} mm; test {elapsed:.1f} s")
     assert summary["outcome"] == "landed" and stats["outcome"] == "landed"
     assert summary["input_counters"]["zenoh_presence_losses"] == 1
+    log = FlightLog.load_npz(tmp_path / "gcs.npz")
+    timeouts = [v["setpoint_timeouts"] for v in stats["vehicles"]]
+    figures = (f"{stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; plant's token "
+               f"gone at flight time {gone[0]:.3f} s, back at {back[0]:.3f} s; events {[text for _, text in events]}; "
+               f"dead-reckoned cycles {summary['input_counters']['dead_reckoning_cycles']}, lockstep timeouts "
+               f"{stats['lockstep_timeouts']}, vehicle setpoint timeouts {timeouts}; test {elapsed:.1f} s")
+    return summary, stats, gone, back, log, figures
+
+
+def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_path):
+    """12 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
+    started again. The ground controller flags the plant's token gone and back (input events,
+    ``zenoh_presence_losses``), the clients reconnect by themselves, the flight goes on and lands;
+    the times and the error after are printed. In lockstep the plant holds its clock while no
+    setpoint comes, so the gap costs little simulated time (the real-time flight is the next test)."""
+    summary, stats, gone, back, log, figures = _fly_through_a_router_restart(net, tmp_path, *MODE)
+    after = tracking_errors(log, back[0] + 1.0, RESTART_FLIGHT_S)
+    print(f"\nrouter restart, lockstep (the plant held its clock meanwhile): {figures}; error after "
+          f"[{back[0] + 1.0:.1f}, {RESTART_FLIGHT_S:g}] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, max "
+          f"{after.payload_position_max_m * 1e3:.2f} mm")
     assert after.payload_position_max_m < 0.05, after  # recovered: tests/test_faults.py's bound after a gap
+
+
+def test_router_restart_in_a_real_time_flight_is_dead_reckoned_through_and_the_flight_recovers(net, tmp_path):
+    """The same restart in real time, where the plant does not wait: the payload and link samples
+    stop for as long as the router is away (1.27 s from the token gone to back, measured 2026-12-23),
+    the ground controller flies that gap on dead reckoning (setpoints never stop: the gap is shorter
+    than --max-input-age, 1.5 s, so no vehicle's own failsafe is needed), and the tracking is back
+    within 2 s of the samples' return: 1.0 mm RMS, 2.5 mm max over [6, 8] s, 0.3 mm after 8 s
+    (alone, against 0.2-0.3 mm in the same flight without a restart)."""
+    summary, stats, gone, back, log, figures = _fly_through_a_router_restart(net, tmp_path)
+    after = tracking_errors(log, back[0] + 2.0, RESTART_FLIGHT_S)
+    print(f"\nrouter restart, real time: {figures}; error after [{back[0] + 2.0:.1f}, {RESTART_FLIGHT_S:g}] s "
+          f"RMS {after.payload_position_rms_m * 1e3:.2f} mm, max {after.payload_position_max_m * 1e3:.2f} mm")
+    gap_cycles = (back[0] - gone[0]) * 200.0  # control cycles at 200 Hz while the token was away
+    assert summary["input_counters"]["dead_reckoning_cycles"] > 0.5 * gap_cycles, summary["input_counters"]
+    assert summary["input_counters"]["withheld_setpoints"] == 0, summary["input_counters"]
+    assert all(v["setpoint_timeouts"] == 0 for v in stats["vehicles"]), stats["vehicles"]
+    assert after.payload_position_max_m < 0.05, after  # recovered: the same bound as in lockstep
