@@ -74,8 +74,6 @@ def _responder(endpoint: str, plant_port: int) -> None:
 
 def measure(seconds: float = 10.0) -> dict:
     """Run the echo for ``seconds``; latency p50/p99/max (ms) over every reply, and how many came back."""
-    import zenoh
-
     with tempfile.TemporaryDirectory(prefix="echo-") as tmp:
         endpoint = f"unixsock-stream/{Path(tmp) / 'zenoh.sock'}"
         session = zenoh_link.open_session(zenoh_link.session_config(listen=[endpoint]))

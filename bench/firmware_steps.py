@@ -336,7 +336,6 @@ def px4_mavlink_steps(vehicle, airframe_text: str, px4_dir: Path = PX4_DIR, time
     (``sitl_plant.firmware.tuning.px4_airframe``), HIL_SENSOR at 250 Hz, physics at 1 kHz."""
     import threading
 
-    from protocol.geometry import rotation_to_quaternion  # noqa: F401  (kept for symmetry with the JSON runner)
     from sitl_plant.firmware.processes import px4_romfs
     from sitl_plant.firmware.px4_simulator import SimulatorLink
     from sitl_plant.motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces

@@ -15,7 +15,6 @@ The same two flights are flown with the emulated ``px4`` profile on PX4's SIH qu
 
 from __future__ import annotations
 
-import math
 import shutil
 import subprocess
 import tempfile
