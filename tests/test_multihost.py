@@ -196,17 +196,24 @@ def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_p
 
 def test_router_restart_in_a_real_time_flight_is_dead_reckoned_through_and_the_flight_recovers(net, tmp_path):
     """The same restart in real time, where the plant does not wait: the payload and link samples
-    stop for as long as the router is away (1.27 s from the token gone to back, measured 2026-12-23),
-    the ground controller flies that gap on dead reckoning (setpoints never stop: the gap is shorter
-    than --max-input-age, 1.5 s, so no vehicle's own failsafe is needed), and the tracking is back
-    within 2 s of the samples' return: 1.0 mm RMS, 2.5 mm max over [6, 8] s, 0.3 mm after 8 s
-    (alone, against 0.2-0.3 mm in the same flight without a restart)."""
+    stop for as long as the router is away (1.27 s and 1.77 s from the token gone to back in two runs,
+    2026-12-23: the new router's start plus the clients' reconnection back-off). The ground controller
+    flies the gap on dead reckoning up to --max-input-age (1.5 s) and withholds every setpoint after
+    that until the samples return (159 in the 1.77 s run: 53 cycles of three); no vehicle's own 1 s
+    setpoint failsafe is reached. The tracking is back within 2 s of the samples' return: 0.55 mm
+    RMS, 2.1 mm max in both runs (0.2-0.3 mm in the same flight without a restart)."""
     summary, stats, gone, back, log, figures = _fly_through_a_router_restart(net, tmp_path)
     after = tracking_errors(log, back[0] + 2.0, RESTART_FLIGHT_S)
-    print(f"\nrouter restart, real time: {figures}; error after [{back[0] + 2.0:.1f}, {RESTART_FLIGHT_S:g}] s "
-          f"RMS {after.payload_position_rms_m * 1e3:.2f} mm, max {after.payload_position_max_m * 1e3:.2f} mm")
-    gap_cycles = (back[0] - gone[0]) * 200.0  # control cycles at 200 Hz while the token was away
-    assert summary["input_counters"]["dead_reckoning_cycles"] > 0.5 * gap_cycles, summary["input_counters"]
-    assert summary["input_counters"]["withheld_setpoints"] == 0, summary["input_counters"]
-    assert all(v["setpoint_timeouts"] == 0 for v in stats["vehicles"]), stats["vehicles"]
+    counters = summary["input_counters"]
+    print(f"\nrouter restart, real time: {figures}; withheld setpoints {counters['withheld_setpoints']}; error after "
+          f"[{back[0] + 2.0:.1f}, {RESTART_FLIGHT_S:g}] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, "
+          f"max {after.payload_position_max_m * 1e3:.2f} mm")
+    gap_s = back[0] - gone[0]  # the samples' gap, to within the liveliness token's few milliseconds
+    rate_hz, n, max_input_age_s = 200.0, 3, 1.5  # gcs fly's defaults, as flown
+    assert counters["dead_reckoning_cycles"] > 0.5 * min(gap_s, max_input_age_s) * rate_hz, counters
+    withheld_cycles = counters["withheld_setpoints"] / n
+    expected = max(0.0, gap_s - max_input_age_s) * rate_hz
+    assert abs(withheld_cycles - expected) <= 15, (gap_s, counters)  # 75 ms for the token's timing
+    if gap_s - max_input_age_s < 0.9:  # the vehicles' own failsafe: 1 s without a setpoint
+        assert all(v["setpoint_timeouts"] == 0 for v in stats["vehicles"]), stats["vehicles"]
     assert after.payload_position_max_m < 0.05, after  # recovered: the same bound as in lockstep
