@@ -156,3 +156,18 @@ def pump_until(links: VehicleLinks, condition, timeout_s: float = 5.0):
         links.service()
         time.sleep(0.002)
     return value
+
+
+def tlog_stamps(tlog) -> tuple[dict, dict]:
+    """``time_boot_ms`` of every ATTITUDE_QUATERNION received, by vehicle, and of every
+    SET_ATTITUDE_TARGET sent, by the vehicle it was sent to (each on that vehicle's clock)."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog))
+    telemetry, setpoints = {}, {}
+    while (msg := log.recv_match(type=["ATTITUDE_QUATERNION", "SET_ATTITUDE_TARGET"])) is not None:
+        if msg.get_type() == "ATTITUDE_QUATERNION":
+            telemetry.setdefault(msg.get_srcSystem(), []).append(msg.time_boot_ms)
+        else:
+            setpoints.setdefault(msg.target_system, []).append(msg.time_boot_ms)
+    return telemetry, setpoints

@@ -13,6 +13,8 @@ from gcs.metrics import FlightLog
 from protocol.impairment import ImpairedLink, ImpairmentSpecError, parse
 from protocol.system import load_system
 
+from .sitl_helpers import tlog_stamps
+
 SYSTEM = load_system("lee2014")
 START = (0.0, 4.2, -0.5)  # the figure-eight's own start, at rest (the paper's start is 1.27 m away)
 
@@ -141,7 +143,7 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
     assert after.payload_position_max_m < 0.05, after
     # --max-input-age, from the tlog: the stamps (time_boot_ms, the vehicle's clock) of what vehicle 2
     # sent last before its blackout and first after it, and of the setpoints around that gap.
-    telemetry, setpoints = _stamps(tmp_path / "faults" / "telemetry.tlog")
+    telemetry, setpoints = tlog_stamps(tmp_path / "faults" / "telemetry.tlog")
     last_heard, heard_again = _widest_gap(telemetry[2])
     assert 1990 <= heard_again - last_heard <= 2010, (last_heard, heard_again)  # the 2 s blackout
     last_sent, sent_again = _widest_gap(setpoints[2])
@@ -149,21 +151,6 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
     assert 0 <= sent_again - heard_again <= 5, (heard_again, sent_again)  # back with the fresh data
     for vid in (1, 3):  # on clocks of their own (offsets of minutes): no gap at all, blackouts or not
         assert np.diff(np.unique(setpoints[vid])).max() < 10, vid  # ticks 5 ms apart (6 with drift)
-
-
-def _stamps(tlog) -> tuple[dict, dict]:
-    """``time_boot_ms`` of every ATTITUDE_QUATERNION received, by vehicle, and of every
-    SET_ATTITUDE_TARGET sent, by the vehicle it was sent to (each on that vehicle's clock)."""
-    from pymavlink import mavutil
-
-    log = mavutil.mavlink_connection(str(tlog))
-    telemetry, setpoints = {}, {}
-    while (msg := log.recv_match(type=["ATTITUDE_QUATERNION", "SET_ATTITUDE_TARGET"])) is not None:
-        if msg.get_type() == "ATTITUDE_QUATERNION":
-            telemetry.setdefault(msg.get_srcSystem(), []).append(msg.time_boot_ms)
-        else:
-            setpoints.setdefault(msg.target_system, []).append(msg.time_boot_ms)
-    return telemetry, setpoints
 
 
 def _widest_gap(stamps) -> tuple[int, int]:

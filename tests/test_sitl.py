@@ -22,7 +22,7 @@ from protocol import zenoh_link
 from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
 from protocol.system import load_system
 
-from .sitl_helpers import connect, pump, pump_until, running_plant
+from .sitl_helpers import connect, pump, pump_until, running_plant, tlog_stamps
 
 SYSTEM = load_system("lee2014")
 LEVEL = np.eye(3)
@@ -117,7 +117,7 @@ def test_lockstep_runs_are_deterministic_whatever_the_vehicles_clocks(tmp_path):
                             record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                             plant_args=("--clock-seed", str(seed))))
         runs.append(np.load(out / "states.npz"))
-        stamps = _attitude_stamps(out / "telemetry.tlog")
+        stamps, _ = tlog_stamps(out / "telemetry.tlog")
         if k == 0:
             first_stamps = stamps
     a, other = runs
@@ -131,16 +131,6 @@ def test_lockstep_runs_are_deterministic_whatever_the_vehicles_clocks(tmp_path):
     first = [stamps[v][0] for v in (1, 2, 3)]
     assert len(set(first)) == 3 and min(first) > 20_000, first
     assert first != [first_stamps[v][0] for v in (1, 2, 3)]
-
-
-def _attitude_stamps(tlog) -> dict:
-    from pymavlink import mavutil
-
-    log = mavutil.mavlink_connection(str(tlog))
-    stamps = {}
-    while (msg := log.recv_match(type="ATTITUDE_QUATERNION")) is not None:
-        stamps.setdefault(msg.get_srcSystem(), []).append(msg.time_boot_ms)
-    return stamps
 
 
 def guided_nogps(links, vid):
