@@ -139,14 +139,14 @@ def test_a_plant_that_never_gets_ready_is_given_up_after_the_startup_timeout():
 
 def test_the_demo_flies_from_a_cold_numba_cache(cold_lockstep_demo):
     """`gcs demo` as a newcomer runs it on a fresh clone: nothing compiled yet, in either process."""
-    run, out, cache = cold_lockstep_demo.run, cold_lockstep_demo.out, cold_lockstep_demo.cache
+    run, out = cold_lockstep_demo.run, cold_lockstep_demo.out
     plant_log = (out / "plant.log").read_text() if (out / "plant.log").exists() else ""
     assert run.returncode == 0, run.stdout + run.stderr + plant_log
     summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "landed", summary
     assert summary["setpoints_rejected"] == 0 and summary["setpoints_accepted"] == summary["setpoints_sent"]
     # Both processes compiled from nothing: the empty cache now holds both kernels.
-    cached = {p.name.split(".")[0] for p in cache.rglob("*.nbi")}
+    cached = cold_lockstep_demo.compiled_kernels()
     assert {"control_kernel", "plant_kernel"} <= cached, sorted(cached)
     compile_s = float(re.search(r"kernels ready in ([0-9.]+) s", plant_log).group(1))
     print(f"plant kernels compiled in {compile_s:.1f} s")
