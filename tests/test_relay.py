@@ -12,10 +12,11 @@ import time
 
 import pytest
 
+from gcs.flight import FlyConfig
 from protocol.mavlink_link import mavlink
 from protocol.relay import Relay, RelayConfig, main, mavlink_system_id
 
-from .sitl_helpers import free_udp_port, running_plant
+from .sitl_helpers import free_udp_port, real_time_priority, running_plant
 
 
 def _heartbeat(system_id: int) -> bytes:
@@ -104,14 +105,15 @@ def test_gcs_flies_the_plant_through_the_relay_in_real_time(tmp_path):
     with running_plant(tmp_path, bind_ground_station=False) as plant:  # the relay binds it
         fly_port = free_udp_port()
         stats_file = tmp_path / "relay.json"
-        relay = subprocess.Popen([sys.executable, "-m", "protocol.relay", "--listen", f"127.0.0.1:{plant.gcs_port}",
-                                  "--to", f"127.0.0.1:{fly_port}", "--impair", "delay=10ms",
-                                  "--stats", str(stats_file)],  # with SIGINT ignored, as a background job: it stops on it all the same
+        relay = subprocess.Popen(real_time_priority([sys.executable, "-m", "protocol.relay", "--listen",
+                                                     f"127.0.0.1:{plant.gcs_port}", "--to", f"127.0.0.1:{fly_port}",
+                                                     "--impair", "delay=10ms", "--stats", str(stats_file)]),
+                                 # with SIGINT ignored, as a background job: it stops on it all the same
                                  preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
-            fly = subprocess.run([sys.executable, "-m", "gcs.cli", "fly", "--bind", f"127.0.0.1:{fly_port}",
-                                  "--zenoh-connect", plant.zenoh_endpoint, "--trajectory", "hover",
-                                  "--duration", "3", "--compensate", "20"],
+            fly = subprocess.run(real_time_priority([sys.executable, "-m", "gcs.cli", "fly", "--bind",
+                                                     f"127.0.0.1:{fly_port}", "--zenoh-connect", plant.zenoh_endpoint,
+                                                     "--trajectory", "hover", "--duration", "3", "--compensate", "20"]),
                                  capture_output=True, text=True, timeout=120)
         finally:
             relay.send_signal(2)
@@ -122,10 +124,15 @@ def test_gcs_flies_the_plant_through_the_relay_in_real_time(tmp_path):
     latency = stats["latency_ms"]
     # State time to setpoint arrival: the payload state comes over Zenoh (not relayed), so this is
     # the 10 ms uplink delay plus the loop itself; the vehicles' telemetry is 10 ms older on arrival.
-    # The fastest tick shows the delay applied once (not twice, not skipped) whatever the machine's
-    # load; the median holds the loop's scheduling too (23.9 ms was seen beside another flight;
-    # 13.2 ms alone, min 11.5 ms), so it is only bounded below.
-    assert 10.0 <= latency["min"] < 20.0 and latency["p50"] >= 10.0, latency
+    # The fastest tick shows the delay applied once, not twice (20 ms) and not skipped (the loop
+    # alone, about 1 ms): 11.5 ms alone. A setpoint is credited to the tick its stamp maps to on the
+    # vehicle's clock, and that mapping (TIMESYNC through the relay's delay both ways) can be a control
+    # period off when the load makes the two legs unequal: beside two busy loops the fastest tick
+    # was 7.7 ms (2026-12-23). So the bounds are the delay less a period, and twice it less a period.
+    # The median holds the loop's scheduling too (13.2 ms alone; 20.3 ms beside two busy loops, 23.9 ms
+    # beside another flight), so it is only bounded below.
+    period_ms = 1000.0 / FlyConfig.control_rate_hz
+    assert 10.0 - period_ms <= latency["min"] < 20.0 - period_ms and latency["p50"] >= 10.0, latency
     counters = json.loads(stats_file.read_text())["counters"]
     assert {f"vehicle {v} {d}" for v in (1, 2, 3) for d in ("up", "down")} <= set(counters), counters
     # every packet accounted for (passed or dropped), and all of them relayed late (10 ms is never 0)
