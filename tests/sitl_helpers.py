@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -87,6 +89,8 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3, bind_ground_station: b
     stats = tmp_path / "plant_stats.json"
     log = tmp_path / "plant.log"
     cmd = plant_command(f"127.0.0.1:{gcs_port}", stats, "--zenoh-listen", endpoint, *args, n=n)
+    if "--lockstep" not in args:
+        cmd = real_time_priority(cmd)
     try:
         with open(log, "w") as out:
             proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT)
@@ -99,6 +103,21 @@ def running_plant(tmp_path: Path, *args: str, n: int = 3, bind_ground_station: b
     finally:
         if links is not None:
             links.close()
+
+
+def real_time_priority(argv: list[str]) -> list[str]:
+    """``argv`` run at a raised scheduling priority (``nice -n -10``), where this process may raise it (root).
+
+    A real-time flight needs the CPU when it asks for it: the plant steps its 1 kHz physics on the
+    wall clock and the ground controller answers every 5 ms tick. Beside two busy loops of equal
+    priority on this 2-core machine (issue 15's loaded run, 2026-12-23) neither got it: a real-time
+    ``gcs fly`` crashed 1.7 s into its flight (306 plant overruns, 153 of 187 cycles without their
+    payload sample), and so did the flight through the router restart. A real-time run on a shared
+    machine is started the same way (README, "Real time on a busy machine"). Lockstep flights need
+    nothing of the kind: the two sides wait for each other."""
+    if os.geteuid() != 0 or shutil.which("nice") is None:
+        return list(argv)
+    return ["nice", "-n", "-10", *argv]
 
 
 def plant_command(gcs: str, stats: Path, *args: str, n: int = 3) -> list[str]:

@@ -24,7 +24,7 @@ from gcs.flight import FlyConfig
 from gcs.metrics import FlightLog, tracking_errors
 
 from . import netns
-from .sitl_helpers import PLANT_STARTUP_TIMEOUT_S, plant_command
+from .sitl_helpers import PLANT_STARTUP_TIMEOUT_S, plant_command, real_time_priority
 
 START = ("0", "4.2", "-0.5")  # the figure-eight's own start, at rest (as tests/test_faults.py)
 ROUTER_PORT = 7447
@@ -45,12 +45,15 @@ def net():
 class Processes:
     """Processes started in the hosts, each logging to a file; all stopped (SIGINT, then SIGKILL) at the end."""
 
-    def __init__(self, folder: Path):
+    def __init__(self, folder: Path, real_time: bool = False):
         self.folder = folder
+        self.real_time = real_time  # a real-time flight: its processes at a raised priority (real_time_priority)
         self.started: list[subprocess.Popen] = []
 
     def start(self, host: netns.Host, name: str, argv: list[str]) -> tuple[subprocess.Popen, Path]:
         log = self.folder / f"{name}.log"
+        if self.real_time:
+            argv = real_time_priority(argv)
         with open(log, "w") as out:
             proc = subprocess.Popen(host.command(*argv), stdout=out, stderr=subprocess.STDOUT)
         self.started.append(proc)
@@ -146,7 +149,7 @@ def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, lis
     plant's token flagged gone once and back once) and returns the summary, the plant's stats, the
     times gone and back, the ground controller's log, and a line of figures to print."""
     began = time.monotonic()
-    procs = Processes(tmp_path)
+    procs = Processes(tmp_path, real_time="--lockstep" not in mode)
     try:
         router = _router(procs, net["router"])
         plant, plant_log = _plant(procs, net, tmp_path, *mode)

@@ -22,7 +22,7 @@ from protocol import zenoh_link
 from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
 from protocol.system import load_system
 
-from .sitl_helpers import connect, pump, pump_until, running_plant, tlog_stamps
+from .sitl_helpers import connect, pump, pump_until, real_time_priority, running_plant, tlog_stamps
 
 SYSTEM = load_system("lee2014")
 LEVEL = np.eye(3)
@@ -344,7 +344,7 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
                    "--summary", str(tmp_path / "fly.json"), "--mcap", str(tmp_path / "fly.mcap")]
         # Started as a shell starts a background job (`gcs fly ... &`, nohup, a CI runner): SIGINT
         # ignored. Ctrl-C must land the vehicles all the same (gcs.cli.take_sigint).
-        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        proc = subprocess.Popen(real_time_priority(fly_cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
             with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
