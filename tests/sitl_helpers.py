@@ -112,9 +112,10 @@ def real_time_priority(argv: list[str]) -> list[str]:
     wall clock and the ground controller answers every 5 ms tick. Beside two busy loops of equal
     priority on this 2-core machine (issue 15's loaded run, 2026-12-23) neither got it: a real-time
     ``gcs fly`` crashed 1.7 s into its flight (306 plant overruns, 153 of 187 cycles without their
-    payload sample), and so did the flight through the router restart. A real-time run on a shared
-    machine is started the same way (README, "Real time on a busy machine"). Lockstep flights need
-    nothing of the kind: the two sides wait for each other."""
+    payload sample); so did the flight through the router restart, which still does beside them at
+    this priority (docs/performance.md, "The suite"). A real-time run on a shared machine is started
+    the same way (README, "Real time on a busy machine"). Lockstep flights need nothing of the kind:
+    the two sides wait for each other."""
     if os.geteuid() != 0 or shutil.which("nice") is None:
         return list(argv)
     return ["nice", "-n", "-10", *argv]
