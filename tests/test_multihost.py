@@ -213,7 +213,8 @@ def test_router_restart_in_a_real_time_flight_is_dead_reckoned_through_and_the_f
           f"[{back[0] + 2.0:.1f}, {RESTART_FLIGHT_S:g}] s RMS {after.payload_position_rms_m * 1e3:.2f} mm, "
           f"max {after.payload_position_max_m * 1e3:.2f} mm")
     gap_s = back[0] - gone[0]  # the samples' gap, to within the liveliness token's few milliseconds
-    rate_hz, max_input_age_s, n = FlyConfig.control_rate_hz, FlyConfig.max_input_age_s, 3  # gcs fly's defaults, as flown
+    rate_hz, max_input_age_s = FlyConfig.control_rate_hz, FlyConfig.max_input_age_s  # gcs fly's defaults, as flown
+    n = len(stats["vehicles"])
     assert counters["dead_reckoning_cycles"] > 0.5 * min(gap_s, max_input_age_s) * rate_hz, counters
     withheld_cycles = counters["withheld_setpoints"] / n
     expected = max(0.0, gap_s - max_input_age_s) * rate_hz

@@ -357,7 +357,7 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
                             and sub.payload.header.flight_time > 3.0:
                         break
                 sub.close()
-            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert proc.poll() is None, "\n".join(proc.communicate())[-3000:]  # its outcome is on stdout
             proc.send_signal(signal.SIGINT)
             out, err = proc.communicate(timeout=60)
         finally:
