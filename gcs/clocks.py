@@ -40,6 +40,12 @@ LEAD_WINDOW = 16
 # Largest lead believed (ms): two periods at 200 Hz; ArduCopter's measured 1-6 ms in flight. A larger
 # excess is a tick the plant stepped on to without our answer, not a mapping that leads.
 LEAD_LIMIT_MS = 10
+# A payload sample older than this when the reference time is asked for is looked for anew first. The
+# flight loop polls its inputs every period, but nothing else does: through the set-up (parameters,
+# arming; about 40 s with three ArduCopters) the clock was extrapolated from the last sample seen
+# before it at the wall clock's rate, and a plant stepping firmware in lockstep runs at the firmware's
+# pace (1.3x real time, measured), so every vehicle's sample came to map up to 9 s after its arrival.
+REFRESH_AFTER_S = 0.05
 
 
 class ReferenceClock:
@@ -52,7 +58,8 @@ class ReferenceClock:
     as old as its time in transit: of the last ``ARRIVAL_WINDOW`` samples the one that arrived
     soonest after its time is believed (the same reason as TIMESYNC's shortest round trip).
     In lockstep the plant holds its clock while it waits for our setpoints, so during a lockstep
-    flight the newest sample's time *is* now.
+    flight the newest sample's time *is* now. Outside one, a newest sample more than
+    ``REFRESH_AFTER_S`` old is looked for anew (the inputs polled) before the time is reckoned.
     """
 
     ARRIVAL_WINDOW = 200  # one second of samples at 200 Hz
@@ -75,13 +82,19 @@ class ReferenceClock:
 
     def now_s(self, mono_ns: int | None = None) -> float | None:
         """Reference time now (s), or at the monotonic instant ``mono_ns``; None before the first sample."""
+        payload = self.inputs.payload
+        if self.lockstep and payload is not None and payload.header.phase == zenoh_link.PHASE_FLYING:
+            self.observe()
+            return payload.header.sim_time
+        now_ns = time.monotonic_ns()
+        if now_ns - self.inputs.payload_arrival_ns > REFRESH_AFTER_S * 1e9:
+            self.inputs.poll()
         self.observe()
         payload = self.inputs.payload
         if payload is None:
             return None
         if self.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
             return payload.header.sim_time
-        now_ns = time.monotonic_ns()
         mono_ns = now_ns if mono_ns is None else mono_ns
         stamp = getattr(self.inputs, "payload_stamp_s", None)
         if stamp is not None:

@@ -72,7 +72,7 @@ def _payload(sim_time: float, phase: int, seq: int = 1):
 
 
 def test_the_reference_clock_runs_in_real_time_and_holds_in_a_lockstep_flight():
-    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0)
+    inputs = SimpleNamespace(poll=lambda: False, payload=None, payload_arrival_ns=0)
     real_time, lockstep = ReferenceClock(inputs, lockstep=False), ReferenceClock(inputs, lockstep=True)
     assert real_time.now_s() is None
     inputs.payload, inputs.payload_arrival_ns = _payload(7.0, zenoh_link.PHASE_FLYING), 1_000_000_000
@@ -83,7 +83,7 @@ def test_the_reference_clock_runs_in_real_time_and_holds_in_a_lockstep_flight():
 
 
 def test_the_reference_clock_believes_the_sample_that_came_soonest():
-    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0)
+    inputs = SimpleNamespace(poll=lambda: False, payload=None, payload_arrival_ns=0)
     clock = ReferenceClock(inputs, lockstep=False)
     # Samples 5 ms apart, each looked at 0.2 ms after it was sent, but one only after 3 ms.
     for seq, late_s in enumerate([0.0002, 0.0002, 0.003, 0.0002]):
@@ -95,12 +95,42 @@ def test_the_reference_clock_believes_the_sample_that_came_soonest():
 
 
 def test_a_stamped_sample_says_how_old_it_is_however_late_it_arrived():
-    inputs = SimpleNamespace(payload=None, payload_arrival_ns=0, payload_stamp_s=None)
+    inputs = SimpleNamespace(poll=lambda: False, payload=None, payload_arrival_ns=0, payload_stamp_s=None)
     clock = ReferenceClock(inputs, lockstep=False)
     inputs.payload = _payload(10.0, zenoh_link.PHASE_FLYING)
     inputs.payload_arrival_ns = time.monotonic_ns()  # decoded just now, but measured 30 ms ago
     inputs.payload_stamp_s = time.time() - 0.030
     assert clock.now_s() == pytest.approx(10.030, abs=2e-3)
+
+
+class _PlantAhead:
+    """Inputs whose plant has moved on since the newest sample decoded: poll() decodes its newest."""
+
+    def __init__(self, phase: int):
+        self.payload, self.payload_stamp_s = _payload(1.435, phase, seq=1), time.time() - 40.0
+        self.payload_arrival_ns = time.monotonic_ns() - 40_000_000_000  # decoded before a 40 s set-up
+        self.polls = 0
+
+    def poll(self) -> bool:
+        self.polls += 1
+        self.payload, self.payload_stamp_s = _payload(53.0, self.payload.header.phase, seq=2), time.time()
+        self.payload_arrival_ns = time.monotonic_ns()
+        return True
+
+
+def test_the_reference_clock_looks_for_a_new_sample_when_its_newest_is_old():
+    """Through the set-up nothing polled the inputs, and the time was extrapolated at the wall clock's
+    rate from the sample seen before it: a lockstep plant stepping three ArduCopters on the stand ran
+    at 1.3x real time, and 40 s later every vehicle's samples mapped up to 9 s after their arrival
+    (measured 2026-12-24, tests/test_firmware_in_the_loop.py's gcs fly)."""
+    held = _PlantAhead(zenoh_link.PHASE_HELD)
+    assert ReferenceClock(held, lockstep=True).now_s() == pytest.approx(53.0, abs=0.01) and held.polls == 1
+    # A lockstep flight's time is its newest sample's, which the flight loop keeps polling: no poll here.
+    flying = _PlantAhead(zenoh_link.PHASE_FLYING)
+    assert ReferenceClock(flying, lockstep=True).now_s() == 1.435 and flying.polls == 0
+    fresh = _PlantAhead(zenoh_link.PHASE_FLYING)
+    fresh.payload_arrival_ns = time.monotonic_ns()  # just decoded: taken as it is
+    assert ReferenceClock(fresh, lockstep=False).now_s() == pytest.approx(41.435, abs=0.01) and fresh.polls == 0
 
 
 def test_a_vehicle_mapped_ahead_of_a_held_lockstep_tick_does_not_age_the_payload():
