@@ -128,6 +128,12 @@ class VehicleClock:
         best = min(range(len(self.exchanges)), key=lambda k: (self.exchanges[k][0], -k))  # ties: the newest
         self.offset_s = self.exchanges[best][1]
 
+    def restart(self) -> None:
+        """The vehicle restarted (a new boot clock): forget the mapping, keep the flight's round trips."""
+        self.exchanges.clear()
+        self.excesses.clear()
+        self.offset_s, self.lead_ms = 0.0, 0
+
     @property
     def synced(self) -> bool:
         return bool(self.exchanges)

@@ -402,6 +402,12 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                       "foreign_packets": {vid: v.foreign_packets for vid, v in zip(self.ids, self.vehicles)},
                       "foreign_sources": [[sysid, where, count] for (sysid, where), count
                                           in self.links.foreign_sources.items()],
+                      # TIMESYNC challenges sent to addresses claiming a vehicle after its silence, and
+                      # answered (the vehicle moved there: address_changes); samples stamped after arrival
+                      "takeover_challenges": {vid: [v.takeover.sent, v.takeover.answered]
+                                              for vid, v in zip(self.ids, self.vehicles)},
+                      "address_changes": {vid: v.address_changes for vid, v in zip(self.ids, self.vehicles)},
+                      "future_vehicle_samples": sum(v.future_samples for v in self.vehicles),
                       "handler_errors": self.links.handler_errors,
                       # telemetry dropped for its signature (unsigned, wrong key, replayed), by kind
                       "signing": self.links.signing.report() if self.links.signing is not None else None},

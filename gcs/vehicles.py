@@ -26,6 +26,7 @@ import numpy as np
 
 from protocol.geometry import rotation_to_quaternion
 
+from .address_takeover import SOURCE_TAKEOVER_S, AddressTakeover
 from .clocks import ReferenceClock, VehicleClock
 from protocol.mavlink_connections import ConnectionSpec, open_connection, parse_connection
 from protocol.mavlink_link import (
@@ -44,11 +45,12 @@ RESULT_NAMES = {0: "accepted", 1: "temporarily rejected", 2: "denied", 3: "unsup
 COMMAND_TIMEOUT_S = 0.5
 COMMAND_RETRIES = 19
 
-# On a UDP socket serving several vehicles, a vehicle's replies go to the address it was last heard
-# from. Another address claiming its system id is dropped and counted (two vehicles set to one id, a
-# stray SITL) unless the vehicle's address has been silent this long: then the vehicle restarted on
-# a new port, and its replies follow it there.
-SOURCE_TAKEOVER_S = 1.0
+# A sample whose time, mapped onto the reference clock, is this far past its own arrival is not one:
+# nothing is measured after it arrives. The mapping errs by tens of milliseconds at most (45 ms seen
+# on the stand with three ArduCopter firmwares in lockstep, 1-6 ms in flight); a
+# forged or corrupt time_boot_ms, taken, would make every true sample after it look stale and move
+# the flight's clock with it. Dropped and counted (future_samples).
+FUTURE_SAMPLE_LIMIT_MS = 1000
 
 
 class VehicleError(RuntimeError):
@@ -90,6 +92,8 @@ class VehicleTelemetry:
     last_packet_ns: int = 0  # arrival of the last packet taken from it (any message)
     foreign_packets: int = 0  # packets with its system id from another connection or address, dropped
     address_changes: int = 0  # times its replies moved to a new address (a restart on a new port)
+    takeover: AddressTakeover = field(default_factory=AddressTakeover)  # challenges to addresses claiming it
+    future_samples: int = 0  # telemetry stamped later than it arrived (FUTURE_SAMPLE_LIMIT_MS), dropped
 
     # Sample times on the reference clock, mapped when asked (the mapping improves as exchanges come).
     @property
@@ -285,14 +289,10 @@ class VehicleLinks:
         connection = connection or own
         if connection is not own:
             return self._foreign(v, f"{connection.name} from {_where(rx.address)}", f"not its connection {own.name}")
-        if (own.transport.learns_peers and v.address is not None and rx.address != v.address):
-            if rx.arrival_ns - v.last_packet_ns < SOURCE_TAKEOVER_S * 1e9:
-                return self._foreign(v, f"{own.name} from {_where(rx.address)}",
-                                     f"it is heard from {_where(v.address)}")
-            log.warning("vehicle %d: now heard from %s on %s (was %s, silent %.1f s): replies go there",
-                        v.system_id, _where(rx.address), own.name, _where(v.address),
-                        (rx.arrival_ns - v.last_packet_ns) / 1e9)
-            v.address_changes += 1
+        if own.transport.learns_peers and v.address is not None:
+            if rx.address != v.address:
+                return self._other_address(v, own, rx)
+            v.takeover.old_address_heard()
         v.address = rx.address
         v.last_packet_ns = rx.arrival_ns
         kind = msg.get_type()
@@ -310,24 +310,30 @@ class VehicleLinks:
             if msg.time_boot_ms <= v.attitude_boot_ms:
                 v.stale_samples += 1
                 return
+            arrival_ms = self._arrival_ms(rx.arrival_ns)
+            if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
+                return self._future(v, msg, arrival_ms)
             attitude, rate = attitude_from_message(msg)
             if not all(math.isfinite(x) for x in (*attitude.flat, *rate)):
                 v.stale_samples += 1
                 return
             v.attitude, v.body_rate = attitude, rate
             v.attitude_boot_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
-            v.attitude_arrival_ms = self._arrival_ms(rx.arrival_ns)
+            v.attitude_arrival_ms = arrival_ms
         elif kind == "LOCAL_POSITION_NED":
             if msg.time_boot_ms <= v.position_boot_ms:
                 v.stale_samples += 1
                 return
+            arrival_ms = self._arrival_ms(rx.arrival_ns)
+            if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
+                return self._future(v, msg, arrival_ms)
             position, velocity = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
             if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
                 v.stale_samples += 1  # NaN or inf: not a position
                 return
             v.position, v.velocity = position, velocity
             v.position_boot_ms = int(msg.time_boot_ms)
-            v.position_arrival_ms = self._arrival_ms(rx.arrival_ns)
+            v.position_arrival_ms = arrival_ms
         elif kind == "TIMESYNC":
             self._timesync(v, msg, rx)
         elif kind == "EKF_STATUS_REPORT":
@@ -351,6 +357,53 @@ class VehicleLinks:
                 v.statustext.append(text)
             v.statustext_id = getattr(msg, "id", 0)
             log.info("vehicle %d: %s", v.system_id, text)
+
+    def _other_address(self, v: VehicleTelemetry, own: VehicleConnection, rx) -> None:
+        """A packet with ``v``'s system id from another address on its UDP socket: dropped, unless it is
+        the answer to the challenge that address was sent (:mod:`.address_takeover`); then the vehicle
+        restarted there, and everything for it goes there from now on."""
+        where = f"{own.name} from {_where(rx.address)}"
+        silent_s = (rx.arrival_ns - v.last_packet_ns) / 1e9
+        if silent_s < SOURCE_TAKEOVER_S:
+            return self._foreign(v, where, f"it is heard from {_where(v.address)}")
+        if v.takeover.answers(rx.address, rx.message):
+            log.warning("vehicle %d: now heard from %s on %s (was %s, silent %.1f s; it answered a TIMESYNC "
+                        "sent there): replies go there", v.system_id, _where(rx.address), own.name,
+                        _where(v.address), silent_s)
+            v.address_changes += 1
+            v.address = rx.address
+            v.last_packet_ns = rx.arrival_ns
+            # A restart begins a new boot clock: samples are ordered, and the clock mapped, afresh.
+            v.attitude_boot_ms = v.position_boot_ms = -1
+            v.clock.restart()
+            return
+        first = rx.address not in v.takeover.pending
+        ts1 = v.takeover.challenge_due(rx.address, rx.arrival_ns)
+        if ts1 is not None:
+            own.transport.send(mavlink.MAVLink_timesync_message(0, ts1), rx.address)
+            if first:
+                log.warning("vehicle %d: silent %.1f s at %s, and %s claims its system id: a TIMESYNC is sent "
+                            "there, and it becomes the vehicle's address only if it answers", v.system_id, silent_s,
+                            _where(v.address), _where(rx.address))
+        self._foreign(v, where, f"{_where(v.address)} silent {silent_s:.1f} s; it becomes the vehicle's address "
+                                "only once it answers the TIMESYNC sent there")
+
+    @staticmethod
+    def _from_the_future(v: VehicleTelemetry, boot_ms: int, arrival_ms: int) -> bool:
+        """Whether a sample stamped ``boot_ms`` maps to later than its arrival at reference time
+        ``arrival_ms`` (by FUTURE_SAMPLE_LIMIT_MS)."""
+        if not v.clock.synced:
+            return False  # its time is its arrival's: it cannot lead
+        return arrival_ms >= 0 and v.clock.reference_ms(int(boot_ms)) - arrival_ms > FUTURE_SAMPLE_LIMIT_MS
+
+    @staticmethod
+    def _future(v: VehicleTelemetry, msg, arrival_ms: int) -> None:
+        if not v.future_samples:
+            mapped_ms = v.clock.reference_ms(int(msg.time_boot_ms))
+            log.warning("vehicle %d: %s stamped %d ms on its clock maps to %d ms on the reference clock, %d ms after "
+                        "it arrived: dropped (and every such sample, counted)", v.system_id, msg.get_type(),
+                        msg.time_boot_ms, mapped_ms, mapped_ms - arrival_ms)
+        v.future_samples += 1
 
     def _handler_error(self, rx, exc: Exception) -> None:
         key = f"{rx.message.get_type()}: {type(exc).__name__}"

@@ -30,6 +30,7 @@ def test_lee2014_ardupilot_flies_the_figure_eight_within_a_centimetre_and_lands_
     assert plant["outcome"] == "landed"
     # ArduCopter refuses an ordinary disarm while it thinks it flies: the ground controller forced it.
     assert summary["input_counters"]["forced_disarms"] == 3
+    assert summary["input_counters"]["future_vehicle_samples"] == 0, summary["input_counters"]
 
 
 def _figure_eight(tmp_path, name, system, system_name, plant_args=()):
@@ -38,6 +39,8 @@ def _figure_eight(tmp_path, name, system, system_name, plant_args=()):
                                   record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   plots=False, progress=False, initial_position=START, plant_args=plant_args))
     log = FlightLog.load_npz(out / "states.npz")
+    # each profile's telemetry, mapped by TIMESYNC, never looks later than it arrived
+    assert summary["input_counters"]["future_vehicle_samples"] == 0, summary["input_counters"]
     return summary, log, tracking_errors(log, 10.0, 20.0)
 
 

@@ -621,5 +621,5 @@ def test_a_second_address_claiming_an_id_on_a_shared_socket_is_counted_and_gets_
     # The first falls silent (a restart on a new port): after SOURCE_TAKEOVER_S the second is the vehicle.
     first.stop()
     poll(links, lambda: links.vehicles[2].address == second.endpoint.address, "replies moving to the new address")
-    assert links.vehicles[2].address_changes == 1
+    assert links.vehicles[2].address_changes == 1 and links.vehicles[2].takeover.answered == 1  # its TIMESYNC answer
     stream_setpoints(links, [2], [second])

@@ -140,6 +140,8 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     # A clock mapping taken for newer telemetry turned every cycle into a gap flown on dead reckoning
     # (1,000-1,900 cycles in the crashed runs); measured since: 0 or 1.
     assert counters["dead_reckoning_cycles"] <= 5, counters
+    # the real firmware's telemetry, mapped by TIMESYNC, never looks later than it arrived; nobody moved
+    assert counters["future_vehicle_samples"] == 0 and not any(counters["address_changes"].values()), counters
     assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
     assert not any(v["armed"] for v in plant["vehicles"])
 
@@ -161,6 +163,8 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     assert summary["payload_position_rms_m"] <= 0.05, summary["payload_position_rms_m"]
     log = np.load(tmp_path / "states.npz")
     assert log["tension"][log["t"] >= 2.0].min() > 0.0
-    assert summary["input_counters"]["dead_reckoning_cycles"] <= 5, summary["input_counters"]
+    counters = summary["input_counters"]
+    assert counters["dead_reckoning_cycles"] <= 5, counters
+    assert counters["future_vehicle_samples"] == 0 and not any(counters["address_changes"].values()), counters
     assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
     assert not any(v["armed"] for v in plant["vehicles"])

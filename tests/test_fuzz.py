@@ -129,6 +129,9 @@ def test_100000_fuzzed_datagrams_at_both_processes_during_a_flight(tmp_path):
     assert {"SET_ATTITUDE_TARGET", "COMMAND_LONG", "SET_MODE", "PARAM_SET"} <= refused
     assert not plant["handler_errors"], plant["handler_errors"]
     assert not summary["input_counters"]["handler_errors"]
+    # No vehicle moved to the fuzzer's socket, whatever pauses the vehicles' telemetry had (it once did,
+    # after 1.0 s without their packets: tests/test_address_takeover.py), and no forged stamp was taken.
+    assert not any(summary["input_counters"]["address_changes"].values()), summary["input_counters"]
     assert sum(v["bad_datagrams"] for v in plant["vehicles"]) > 10_000
     assert sum(v["link_guard"]["refused_total"] for v in plant["vehicles"]) > 1_000
     assert summary["bad_datagrams"] > 5_000

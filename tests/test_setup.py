@@ -97,6 +97,9 @@ class FakeVehicle(threading.Thread):
                 self._reply(self._param_value(name))
         elif kind == "COMMAND_LONG":
             self._command(msg, px4)
+        elif kind == "TIMESYNC" and msg.tc1 == 0:
+            # GCS_MAVLINK::handle_timesync (ArduPilot), MavlinkTimesync::handle_message (PX4): ts1 echoed
+            self._reply(mavlink.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
 
     def _param_value(self, name):
         value = self.params[name]
