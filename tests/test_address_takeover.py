@@ -47,9 +47,9 @@ class _Received:
 
 
 def _challenges(endpoint: UdpEndpoint, timeout_s: float = 2.0) -> list[int]:
-    """The ts1 of every TIMESYNC request waiting at ``endpoint`` (waits for the first)."""
+    """The ts1 of every TIMESYNC request waiting at ``endpoint`` (waits for the first; the test's sends
+    all happened before, and loopback delivers within sendto)."""
     select.select([endpoint], [], [], timeout_s)
-    time.sleep(0.05)  # the rest of one burst
     return [rx.message.ts1 for rx in endpoint.receive() if rx.message.get_type() == "TIMESYNC" and rx.message.tc1 == 0]
 
 
@@ -162,7 +162,7 @@ def test_a_fuzzer_repeating_the_vehicles_ids_while_they_are_silent_never_becomes
         datagrams = frames(random.Random(2026), 3000, system_ids=(1, 2, 3))
         end = time.monotonic() + 2.5
         sent = 0
-        while time.monotonic() < end:
+        while time.monotonic() < end or sent < len(datagrams):  # however slowly this machine runs it
             for data in datagrams[sent:sent + 30]:
                 fuzzer.send_raw(data, links.endpoint.address)
             sent = min(sent + 30, len(datagrams))
@@ -171,7 +171,6 @@ def test_a_fuzzer_repeating_the_vehicles_ids_while_they_are_silent_never_becomes
                     fuzzer.send(mavlink.MAVLink_timesync_message(1, rx.message.ts1 ^ 0x5A5A), links.endpoint.address)
             links.service()
             links.wait(0.02)
-        assert sent == 3000
         for vid, v in links.vehicles.items():
             assert v.address == heard[vid] and v.address_changes == 0, vid
             assert v.attitude_boot_ms == 1000 + vid - 1, (vid, v.attitude_boot_ms)  # nothing forged taken
