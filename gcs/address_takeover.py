@@ -30,13 +30,16 @@ A vehicle that does not answer TIMESYNC keeps the first address it was heard fro
 from __future__ import annotations
 
 import secrets
+from collections import deque
 from dataclasses import dataclass, field
 
 # The vehicle's address must have been silent this long before another address is even challenged.
 SOURCE_TAKEOVER_S = 1.0
 # A challenged address is sent a new request at most this often (its packets keep coming meanwhile).
 CHALLENGE_RESEND_S = 0.5
-# Challenges remembered per vehicle: a sender posing from many ports cannot grow this without bound.
+# Challenges remembered per vehicle, and new ones sent per second at most: a sender posing from many
+# ports (or forging their source addresses) can neither grow this nor use us to send a datagram for
+# each of its own.
 CHALLENGES_KEPT = 8
 
 
@@ -53,6 +56,7 @@ class AddressTakeover:
     pending: dict = field(default_factory=dict)  # address -> Challenge
     sent: int = 0
     answered: int = 0
+    opened_ns: deque = field(default_factory=lambda: deque(maxlen=CHALLENGES_KEPT))  # when the last ones were made
 
     def old_address_heard(self) -> None:
         """The vehicle is alive where it was: no other address is taken on an answer already sent."""
@@ -60,11 +64,14 @@ class AddressTakeover:
 
     def challenge_due(self, address, arrival_ns: int) -> int | None:
         """The ts1 to send ``address`` now (a new challenge, or the old one again), or None if one went
-        out to it less than CHALLENGE_RESEND_S ago."""
+        out to it less than CHALLENGE_RESEND_S ago, or CHALLENGES_KEPT new ones in the last second."""
         challenge = self.pending.get(address)
         if challenge is not None and arrival_ns - challenge.sent_ns < CHALLENGE_RESEND_S * 1e9:
             return None
         if challenge is None:
+            if len(self.opened_ns) == CHALLENGES_KEPT and arrival_ns - self.opened_ns[0] < 1e9:
+                return None
+            self.opened_ns.append(arrival_ns)
             if len(self.pending) >= CHALLENGES_KEPT:
                 del self.pending[next(iter(self.pending))]  # the oldest
             challenge = Challenge(secrets.randbits(62) + 1, arrival_ns)

@@ -80,12 +80,17 @@ class ReferenceClock:
         self._seen = (payload.header.phase, payload.header.seq)
         self._behind.append(self.inputs.payload_arrival_ns / 1e9 - payload.header.sim_time)
 
+    def held(self) -> bool:
+        """Whether the reference time is a lockstep plant's held tick (its newest sample's), not a clock
+        that runs with the wall clock's."""
+        payload = self.inputs.payload
+        return self.lockstep and payload is not None and payload.header.phase == zenoh_link.PHASE_FLYING
+
     def now_s(self, mono_ns: int | None = None) -> float | None:
         """Reference time now (s), or at the monotonic instant ``mono_ns``; None before the first sample."""
-        payload = self.inputs.payload
-        if self.lockstep and payload is not None and payload.header.phase == zenoh_link.PHASE_FLYING:
+        if self.held():
             self.observe()
-            return payload.header.sim_time
+            return self.inputs.payload.header.sim_time
         now_ns = time.monotonic_ns()
         if now_ns - self.inputs.payload_arrival_ns > REFRESH_AFTER_S * 1e9:
             self.inputs.poll()

@@ -408,6 +408,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                                               for vid, v in zip(self.ids, self.vehicles)},
                       "address_changes": {vid: v.address_changes for vid, v in zip(self.ids, self.vehicles)},
                       "future_vehicle_samples": sum(v.future_samples for v in self.vehicles),
+                      "vehicle_reboots": {vid: v.boot_restarts for vid, v in zip(self.ids, self.vehicles)},
                       "handler_errors": self.links.handler_errors,
                       # telemetry dropped for its signature (unsigned, wrong key, replayed), by kind
                       "signing": self.links.signing.report() if self.links.signing is not None else None},

@@ -51,6 +51,12 @@ COMMAND_RETRIES = 19
 # forged or corrupt time_boot_ms, taken, would make every true sample after it look stale and move
 # the flight's clock with it. Dropped and counted (future_samples).
 FUTURE_SAMPLE_LIMIT_MS = 1000
+FUTURE_RESYNC_S = 0.2  # a vehicle sending such samples is asked for its time again, at most this often
+# A sample this much older than the newest taken from the vehicle is no late packet (UDP reorders by
+# milliseconds): the vehicle rebooted on the same connection (a serial radio, TCP, its UDP port), and
+# its samples are ordered, and its clock mapped, afresh. Kept older, they would all be "stale" until
+# the new boot clock passed the old one.
+BOOT_RESTART_MS = 5000
 
 
 class VehicleError(RuntimeError):
@@ -94,6 +100,8 @@ class VehicleTelemetry:
     address_changes: int = 0  # times its replies moved to a new address (a restart on a new port)
     takeover: AddressTakeover = field(default_factory=AddressTakeover)  # challenges to addresses claiming it
     future_samples: int = 0  # telemetry stamped later than it arrived (FUTURE_SAMPLE_LIMIT_MS), dropped
+    future_resync_ns: int = 0  # when such a sample last made us ask the vehicle's time
+    boot_restarts: int = 0  # samples far older than the newest (BOOT_RESTART_MS): a reboot, followed
 
     # Sample times on the reference clock, mapped when asked (the mapping improves as exchanges come).
     @property
@@ -307,12 +315,14 @@ class VehicleLinks:
             v.custom_mode = int(msg.custom_mode)
             v.autopilot = int(msg.autopilot)
         elif kind == "ATTITUDE_QUATERNION":
+            if msg.time_boot_ms < v.attitude_boot_ms - BOOT_RESTART_MS:
+                self._rebooted(v, f"ATTITUDE_QUATERNION stamped {msg.time_boot_ms} ms after {v.attitude_boot_ms} ms")
             if msg.time_boot_ms <= v.attitude_boot_ms:
                 v.stale_samples += 1
                 return
             arrival_ms = self._arrival_ms(rx.arrival_ns)
             if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
-                return self._future(v, msg, arrival_ms)
+                return self._future(v, msg, arrival_ms, rx.arrival_ns)
             attitude, rate = attitude_from_message(msg)
             if not all(math.isfinite(x) for x in (*attitude.flat, *rate)):
                 v.stale_samples += 1
@@ -321,12 +331,14 @@ class VehicleLinks:
             v.attitude_boot_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
             v.attitude_arrival_ms = arrival_ms
         elif kind == "LOCAL_POSITION_NED":
+            if msg.time_boot_ms < v.position_boot_ms - BOOT_RESTART_MS:
+                self._rebooted(v, f"LOCAL_POSITION_NED stamped {msg.time_boot_ms} ms after {v.position_boot_ms} ms")
             if msg.time_boot_ms <= v.position_boot_ms:
                 v.stale_samples += 1
                 return
             arrival_ms = self._arrival_ms(rx.arrival_ns)
             if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
-                return self._future(v, msg, arrival_ms)
+                return self._future(v, msg, arrival_ms, rx.arrival_ns)
             position, velocity = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
             if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
                 v.stale_samples += 1  # NaN or inf: not a position
@@ -373,11 +385,10 @@ class VehicleLinks:
             v.address_changes += 1
             v.address = rx.address
             v.last_packet_ns = rx.arrival_ns
-            # A restart begins a new boot clock: samples are ordered, and the clock mapped, afresh.
-            v.attitude_boot_ms = v.position_boot_ms = -1
-            v.clock.restart()
-            return
-        first = rx.address not in v.takeover.pending
+            if not self._same_boot_clock(v, int(rx.message.tc1), rx.arrival_ns):
+                self._rebooted(v, "its answer's clock is not the one mapped")
+            return  # else a new path to the same autopilot (a mavlink-router restarted): all stays
+        first = not v.takeover.pending  # said once per silence, however many ports claim it
         ts1 = v.takeover.challenge_due(rx.address, rx.arrival_ns)
         if ts1 is not None:
             own.transport.send(mavlink.MAVLink_timesync_message(0, ts1), rx.address)
@@ -388,22 +399,44 @@ class VehicleLinks:
         self._foreign(v, where, f"{_where(v.address)} silent {silent_s:.1f} s; it becomes the vehicle's address "
                                 "only once it answers the TIMESYNC sent there")
 
-    @staticmethod
-    def _from_the_future(v: VehicleTelemetry, boot_ms: int, arrival_ms: int) -> bool:
-        """Whether a sample stamped ``boot_ms`` maps to later than its arrival at reference time
-        ``arrival_ms`` (by FUTURE_SAMPLE_LIMIT_MS)."""
-        if not v.clock.synced:
-            return False  # its time is its arrival's: it cannot lead
-        return arrival_ms >= 0 and v.clock.reference_ms(int(boot_ms)) - arrival_ms > FUTURE_SAMPLE_LIMIT_MS
+    def _same_boot_clock(self, v: VehicleTelemetry, tc1_ns: int, arrival_ns: int) -> bool:
+        """Whether a TIMESYNC answer's ``tc1`` (the vehicle's time, ns) is where the vehicle's clock
+        mapping puts it now, within BOOT_RESTART_MS: the same boot."""
+        now = self.reference.now_s(arrival_ns) if self.reference is not None else None
+        if not v.clock.synced or now is None:
+            return False
+        return abs(tc1_ns / 1e6 - v.clock.boot_ms(now * 1e3)) < BOOT_RESTART_MS
 
     @staticmethod
-    def _future(v: VehicleTelemetry, msg, arrival_ms: int) -> None:
+    def _rebooted(v: VehicleTelemetry, why: str) -> None:
+        """A new boot clock: the samples are ordered, and the clock mapped, afresh."""
+        v.boot_restarts += 1
+        if v.boot_restarts <= 5:  # then only counted: a sender on the vehicle's own address could repeat it
+            log.warning("vehicle %d: rebooted (%s): its telemetry is ordered and its clock mapped afresh", v.system_id, why)
+        v.attitude_boot_ms = v.position_boot_ms = -1
+        v.clock.restart()
+
+    def _from_the_future(self, v: VehicleTelemetry, boot_ms: int, arrival_ms: int) -> bool:
+        """Whether a sample stamped ``boot_ms`` maps to later than its arrival at reference time
+        ``arrival_ms`` (by FUTURE_SAMPLE_LIMIT_MS). Not asked in a lockstep flight: the reference time is
+        then the newest payload sample's tick, and through a gap in those samples the plant steps on
+        with the vehicles (on our setpoints, or its lockstep timeout) while that tick stands still."""
+        if not v.clock.synced or self.reference is None or self.reference.held():
+            return False  # a sample's time is its arrival's (it cannot lead), or arrival has no time
+        return arrival_ms >= 0 and v.clock.reference_ms(int(boot_ms)) - arrival_ms > FUTURE_SAMPLE_LIMIT_MS
+
+    def _future(self, v: VehicleTelemetry, msg, arrival_ms: int, arrival_ns: int) -> None:
         if not v.future_samples:
             mapped_ms = v.clock.reference_ms(int(msg.time_boot_ms))
             log.warning("vehicle %d: %s stamped %d ms on its clock maps to %d ms on the reference clock, %d ms after "
                         "it arrived: dropped (and every such sample, counted)", v.system_id, msg.get_type(),
                         msg.time_boot_ms, mapped_ms, mapped_ms - arrival_ms)
         v.future_samples += 1
+        # Forged, or the mapping is what is wrong: ask the vehicle for its time again (at most every
+        # FUTURE_RESYNC_S), so that a wrong mapping is mended by the next answer, not kept for the flight.
+        if arrival_ns - v.future_resync_ns > FUTURE_RESYNC_S * 1e9:
+            v.future_resync_ns = arrival_ns
+            self.request_timesync([v.system_id])
 
     def _handler_error(self, rx, exc: Exception) -> None:
         key = f"{rx.message.get_type()}: {type(exc).__name__}"

@@ -79,9 +79,13 @@ def test_the_old_address_heard_again_cancels_every_challenge_and_they_are_bounde
     ts1 = t.challenge_due(("127.0.0.1", 5001), 0)
     t.old_address_heard()
     assert not t.answers(("127.0.0.1", 5001), mavlink.MAVLink_timesync_message(123, ts1))
-    for port in range(6000, 6000 + 3 * CHALLENGES_KEPT):  # a sender posing from many ports
-        t.challenge_due(("127.0.0.1", port), 0)
-    assert len(t.pending) == CHALLENGES_KEPT and ("127.0.0.1", 6000 + 3 * CHALLENGES_KEPT - 1) in t.pending
+    t = AddressTakeover()
+    made = [t.challenge_due(("127.0.0.1", port), int(0.1 * S)) for port in range(6000, 6000 + 3 * CHALLENGES_KEPT)]
+    # a sender posing from many ports within a second: CHALLENGES_KEPT challenges, no more datagrams
+    assert sum(ts1 is not None for ts1 in made) == CHALLENGES_KEPT and len(t.pending) == CHALLENGES_KEPT
+    assert t.challenge_due(("127.0.0.1", 7000), int(1.05 * S)) is None
+    assert t.challenge_due(("127.0.0.1", 7000), int(1.2 * S)) is not None  # a second later: one more, the oldest out
+    assert len(t.pending) == CHALLENGES_KEPT and ("127.0.0.1", 6000) not in t.pending
 
 
 # --- the ground station ---------------------------------------------------------------------------
@@ -110,7 +114,8 @@ def test_after_a_read_stall_the_first_packet_from_another_address_is_challenged_
         later = after_stall + int((SOURCE_TAKEOVER_S + 0.1) * S)
         receive(mavlink.MAVLink_timesync_message(1, ts1s[0]), 2, impostor.address, later)
         assert v.address == real and v.address_changes == 0 and v.foreign_packets == 2
-        assert _challenges(impostor) != ts1s
+        again = _challenges(impostor)
+        assert len(again) == 1 and again != ts1s
     finally:
         links.close()
         impostor.close()
@@ -140,6 +145,44 @@ def test_a_restarted_vehicle_that_answers_is_followed_and_its_new_boot_clock_tak
     finally:
         links.close()
         restarted.close()
+
+
+def test_a_new_path_to_the_same_autopilot_keeps_its_clock_mapping_and_its_samples_order():
+    """A companion's mavlink-router restarted: the autopilot did not, and its answer's clock says so."""
+    links = VehicleLinks([1, 2], ("127.0.0.1", 0), reference=_MonotonicReference())
+    router = UdpEndpoint(("127.0.0.1", 0), 2, 1)
+    try:
+        receive = _Received(links)
+        v = links.vehicles[2]
+        v.clock.on_reply(10 * S, 10 * S - 1_000_000, 10.001)  # its boot clock is the reference clock
+        receive(_attitude(11_000), 2, ("127.0.0.1", 40002), 11 * S)
+        receive(_heartbeat(), 2, router.address, 13 * S)
+        [ts1] = _challenges(router)
+        receive(mavlink.MAVLink_timesync_message(13 * S + 2_000_000, ts1), 2, router.address, 13 * S + 1_000_000)
+        assert v.address == router.address and v.boot_restarts == 0 and v.clock.synced
+        receive(_attitude(10_990), 2, router.address, 13 * S + 2_000_000)  # older than the newest: still stale
+        assert v.attitude_boot_ms == 11_000 and v.stale_samples == 1
+        receive(_attitude(13_002), 2, router.address, 13 * S + 3_000_000)
+        assert v.attitude_boot_ms == 13_002
+    finally:
+        links.close()
+        router.close()
+
+
+def test_a_reboot_on_the_same_connection_is_followed():
+    """A serial radio or TCP link, or the same UDP port: its new boot clock's samples are not "stale"."""
+    links = VehicleLinks([1], ("127.0.0.1", 0))
+    try:
+        receive = _Received(links)
+        v = links.vehicles[1]
+        receive(_attitude(600_000), 1, ("127.0.0.1", 40001), 1 * S)
+        v.clock.on_reply(5 * S, int(0.9 * S), 1.0)
+        receive(_attitude(599_990), 1, ("127.0.0.1", 40001), 2 * S)  # a late packet: dropped
+        assert v.attitude_boot_ms == 600_000 and v.stale_samples == 1 and v.boot_restarts == 0
+        receive(_attitude(3_000), 1, ("127.0.0.1", 40001), 40 * S)  # 3 s after its reboot
+        assert v.attitude_boot_ms == 3_000 and v.boot_restarts == 1 and not v.clock.synced
+    finally:
+        links.close()
 
 
 def test_a_fuzzer_repeating_the_vehicles_ids_while_they_are_silent_never_becomes_them():
@@ -183,30 +226,54 @@ def test_a_fuzzer_repeating_the_vehicles_ids_while_they_are_silent_never_becomes
 
 
 class _MonotonicReference:
-    """A reference clock that is the monotonic clock (real time, one host)."""
+    """A reference clock that is the monotonic clock (real time, one host); ``held`` as a lockstep
+    flight's newest tick would be."""
+
+    def __init__(self, held: bool = False):
+        self._held = held
+
+    def held(self) -> bool:
+        return self._held
 
     @staticmethod
     def now_s(mono_ns: int | None = None) -> float:
         return (time.monotonic_ns() if mono_ns is None else mono_ns) / 1e9
 
 
-def test_telemetry_stamped_later_than_it_arrived_is_dropped_and_counted():
+def test_telemetry_stamped_later_than_it_arrived_is_dropped_counted_and_the_vehicle_asked_its_time():
     links = VehicleLinks([1], ("127.0.0.1", 0), reference=_MonotonicReference())
+    vehicle = UdpEndpoint(("127.0.0.1", 0), 1, 1)
     try:
         receive = _Received(links)
         v = links.vehicles[1]
         v.clock.on_reply(10 * S, 10 * S - 1_000_000, 10.001)  # its boot clock is the reference clock
         assert abs(v.clock.offset_s) < 1e-9
         at = 12 * S
-        receive(_attitude(12_000), 1, ("127.0.0.1", 40001), at)
+        receive(_attitude(12_000), 1, vehicle.address, at)
         assert v.attitude_boot_ms == 12_000 and v.attitude_time_ms in (12_000, 12_001)
         # 50 days ahead (the fuzz run's), and just past the limit: neither taken, nor blocking what follows
         for boot_ms in (4_294_966_000, 12_001 + FUTURE_SAMPLE_LIMIT_MS + 5):
-            receive(_attitude(boot_ms, tilted=True), 1, ("127.0.0.1", 40001), at + 1_000_000)
+            receive(_attitude(boot_ms, tilted=True), 1, vehicle.address, at + 1_000_000)
             receive(mavlink.MAVLink_local_position_ned_message(boot_ms, 1e3, 0, 0, 0, 0, 0), 1,
-                    ("127.0.0.1", 40001), at + 1_000_000)
+                    vehicle.address, at + 1_000_000)
         assert v.future_samples == 4 and v.attitude_boot_ms == 12_000 and v.position is None
-        receive(_attitude(12_010), 1, ("127.0.0.1", 40001), at + 10_000_000)  # the vehicle's next: taken
+        # Forged, or a mapping gone wrong: the vehicle is asked its time again, once for the four.
+        assert len(_challenges(vehicle)) == 1
+        receive(_attitude(12_010), 1, vehicle.address, at + 10_000_000)  # the vehicle's next: taken
         assert v.attitude_boot_ms == 12_010 and v.attitude[2, 2] == 1.0
+    finally:
+        links.close()
+        vehicle.close()
+
+
+def test_in_a_lockstep_flight_a_tick_past_the_newest_payload_sample_is_taken():
+    """Through a gap in the payload samples the plant steps on with the vehicles (our setpoints, or its
+    lockstep timeout) while the newest payload tick, the reference time then, stands still."""
+    links = VehicleLinks([1], ("127.0.0.1", 0), reference=_MonotonicReference(held=True))
+    try:
+        v = links.vehicles[1]
+        v.clock.on_reply(10 * S, 10 * S - 1_000_000, 10.001)
+        _Received(links)(_attitude(12_000 + 2 * FUTURE_SAMPLE_LIMIT_MS), 1, ("127.0.0.1", 40001), 12 * S)
+        assert v.attitude_boot_ms == 12_000 + 2 * FUTURE_SAMPLE_LIMIT_MS and v.future_samples == 0
     finally:
         links.close()
