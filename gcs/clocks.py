@@ -98,7 +98,7 @@ class ReferenceClock:
         payload = self.inputs.payload
         if payload is None:
             return None
-        if self.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
+        if self.held():  # the poll may have brought the flight's first sample
             return payload.header.sim_time
         mono_ns = now_ns if mono_ns is None else mono_ns
         stamp = getattr(self.inputs, "payload_stamp_s", None)
