@@ -298,8 +298,12 @@ class PlantStateSubscriber:
     (``Timestamp.get_id()``; the plant stamps every sample). The first valid sample's publisher is
     followed; valid samples from another are counted in ``foreign_samples`` and dropped (logged
     once per publisher), unless the one followed has been silent for ``PUBLISHER_TAKEOVER_S``: then
-    the plant was restarted, and its new session is followed. Zenoh without authentication cannot
-    stop a publisher from forging another session's stamp: README "Security".
+    the plant was restarted, and its new session is followed. Silent means silent in what
+    :meth:`poll` reads as well: after a stall of the loop's own reads (this machine's host takes
+    the CPU for tens of milliseconds, sometimes for over a second) the plant's samples wait behind a
+    second publisher's, and the first read must not move the loop to that one (the same race that
+    moved vehicles to a fuzzer's socket, gcs/address_takeover.py). Zenoh without authentication
+    cannot stop a publisher from forging another session's stamp: README "Security".
     """
 
     RING_DEPTH = 32
@@ -329,27 +333,40 @@ class PlantStateSubscriber:
 
     def poll(self) -> bool:
         """Decode every sample waiting; True if a newer payload or link sample came."""
-        links, _ = self._newest(self._links_sub, lambda data: decode_links(data, self._n), self.links)
+        links_waiting = self._waiting(self._links_sub, lambda data: decode_links(data, self._n))
+        payload_waiting = self._waiting(self._payload_sub, decode_payload)
+        if any(source == self.publisher for source, _, _ in links_waiting + payload_waiting):
+            self._publisher_heard_ns = time.monotonic_ns()  # it speaks in this read: not silent, however long the stall
+        links, _ = self._newest(links_waiting, self.links)
         if links is not None:
             self.links, self.links_arrival_ns = links, time.monotonic_ns()
-        payload, stamp = self._newest(self._payload_sub, decode_payload, self.payload)
+        payload, stamp = self._newest(payload_waiting, self.payload)
         if payload is not None:
             self.payload, self.payload_arrival_ns = payload, time.monotonic_ns()
             self.payload_stamp_s = stamp.get_time().timestamp() if stamp is not None else None
         return links is not None or payload is not None
 
-    def _newest(self, subscriber, decode, held):
-        """The newest valid sample waiting on ``subscriber`` that is newer than ``held`` and its Zenoh
-        timestamp, else (None, None)."""
-        newest, stamp = None, None
+    def _waiting(self, subscriber, decode) -> list:
+        """Every valid sample waiting on ``subscriber``, in arrival order: (its publisher, the decoded
+        sample, its Zenoh timestamp). Invalid ones are counted and dropped."""
+        waiting = []
         while (sample := subscriber.try_recv()) is not None:
             try:
                 decoded = decode(bytes(sample.payload))
             except CodecError:
                 self.bad_samples += 1
                 continue
+            stamp = sample.timestamp
+            waiting.append((str(stamp.get_id()) if stamp is not None else "unstamped", decoded, stamp))
+        return waiting
+
+    def _newest(self, waiting: list, held):
+        """The newest of the ``waiting`` samples (:meth:`_waiting`) from the publisher followed that is
+        newer than ``held``, and its Zenoh timestamp, else (None, None)."""
+        newest, stamp = None, None
+        for source, decoded, sample_stamp in waiting:
             followed = self.publisher
-            if not self._from_publisher(sample.timestamp):
+            if not self._from_publisher(source):
                 continue
             if self.publisher != followed:
                 held = newest = None  # a new publisher (a restarted plant) counts its samples from 1 again
@@ -357,12 +374,12 @@ class PlantStateSubscriber:
             if current is not None and decoded.header.seq <= current.header.seq:
                 self.stale_samples += 1
                 continue
-            newest, stamp = decoded, sample.timestamp
+            newest, stamp = decoded, sample_stamp
         return newest, stamp
 
-    def _from_publisher(self, stamp) -> bool:
-        """Whether a valid sample stamped ``stamp`` comes from the publisher followed (see the class)."""
-        source = str(stamp.get_id()) if stamp is not None else "unstamped"
+    def _from_publisher(self, source: str) -> bool:
+        """Whether a valid sample from the Zenoh session ``source`` comes from the publisher followed
+        (see the class)."""
         now = time.monotonic_ns()
         if source != self.publisher:
             if self.publisher is not None and now - self._publisher_heard_ns < self.PUBLISHER_TAKEOVER_S * 1e9:

@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -290,6 +291,57 @@ def test_zenoh_samples_malformed_or_from_a_second_publisher_are_counted_and_drop
         with zenoh.open(zenoh_link.session_config(connect=[endpoint])) as restarted:
             _until(lambda: (put(restarted, 1), inputs.poll(), inputs.publisher == str(restarted.zid()))[-1])
             assert inputs.publisher_changes == 1 and inputs.payload.header.seq == 1
+        inputs.close()
+
+
+class _Waiting:
+    """A subscriber's ring channel filled by the test, in the order it chooses (Zenoh's own delivery
+    order between two sessions is not the test's to choose)."""
+
+    def __init__(self):
+        self.samples = []
+
+    def try_recv(self):
+        return self.samples.pop(0) if self.samples else None
+
+
+def test_a_second_publisher_read_first_after_a_stall_is_not_taken_for_a_restarted_plant(tmp_path):
+    """The loop's reads stall for longer than PUBLISHER_TAKEOVER_S (the host took the CPU) while the
+    plant and a second publisher both go on: a second publisher's sample is read first, the plant's
+    behind it. The plant spoke in that read, so it is not silent: the second one's are dropped and
+    counted. Only a read with nothing from the plant moves the subscriber to a new one."""
+    endpoint = f"unixsock-stream/{tmp_path / 'zenoh.sock'}"
+    with zenoh.open(zenoh_link.session_config(listen=[endpoint])) as hub, \
+            zenoh.open(zenoh_link.session_config(connect=[endpoint])) as plant, \
+            zenoh.open(zenoh_link.session_config(connect=[endpoint])) as other, \
+            zenoh.open(zenoh_link.session_config(connect=[endpoint])) as restarted:
+        inputs = zenoh_link.PlantStateSubscriber(hub, zenoh_link.DEFAULT_PREFIX, 3)
+        waiting = {"payload": _Waiting(), "links": _Waiting()}
+        inputs._payload_sub, inputs._links_sub = waiting["payload"], waiting["links"]
+        inputs.PUBLISHER_TAKEOVER_S = 0.2  # the stall below outlasts it, as a 1.2 s one outlasts 1 s
+
+        def put(session, seq):
+            payload, links = _samples(seq)
+            stamp = session.new_timestamp()
+            waiting["payload"].samples.append(SimpleNamespace(payload=payload, timestamp=stamp))
+            waiting["links"].samples.append(SimpleNamespace(payload=links, timestamp=stamp))
+
+        for seq in (1, 2, 3):
+            put(plant, seq)
+        inputs.poll()
+        assert inputs.publisher == str(plant.zid()) and inputs.payload.header.seq == 3
+        time.sleep(0.3)  # the stall: nothing read
+        put(other, 10 ** 6)
+        put(plant, 4)
+        inputs.poll()
+        assert inputs.publisher == str(plant.zid()) and inputs.publisher_changes == 0
+        assert inputs.payload.header.seq == 4 and inputs.links.header.seq == 4
+        assert inputs.foreign_samples == 2 and inputs.foreign_publishers == {str(other.zid()): 2}
+        time.sleep(0.3)  # the plant gone: a read with nothing of it
+        put(restarted, 1)
+        inputs.poll()
+        assert inputs.publisher == str(restarted.zid()) and inputs.publisher_changes == 1
+        assert inputs.payload.header.seq == 1
         inputs.close()
 
 
