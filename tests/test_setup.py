@@ -91,7 +91,12 @@ class FakeVehicle(threading.Thread):
                 value = struct.unpack("<i", struct.pack("<f", value))[0]
             self.log.append(f"set {name}={value:g}")
             if name in self.behaviour.get("refuse_params", ()):
-                return  # ArduPilot's answer to a parameter it will not set: none
+                return  # the answer to a name the firmware does not have: none (ArduPilot before PARAM_ERROR)
+            if name in self.behaviour.get("deny_params", ()) and name in self.params:
+                # GCS_MAVLINK::handle_param_set (GCS_Param.cpp), a parameter not settable over MAVLink:
+                # "Param write denied", and the unchanged value echoed
+                self._reply(mavlink.MAVLink_statustext_message(4, f"Param write denied ({name})".encode()))
+                return self._reply(self._param_value(name))
             if name in self.params:
                 self.params[name] = value
                 self._reply(self._param_value(name))
@@ -206,8 +211,12 @@ def test_ardupilot_set_up_reads_modifies_and_writes_guid_options_and_turns_angle
 
 
 def test_guid_options_not_confirmed_is_fatal_and_nobody_arms(fleet):
-    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"refuse_params": ("GUID_OPTIONS",)})])
-    with pytest.raises(VehicleError, match="vehicle 2: could not set GUID_OPTIONS = 9.*climb rate"):
+    """ArduCopter refuses a parameter it will not let a ground station set with its unchanged value and
+    a STATUSTEXT; the error names both. (A name it does not have gets no answer at all: the PX4 case
+    below times out on that path.)"""
+    links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"deny_params": ("GUID_OPTIONS",)})])
+    with pytest.raises(VehicleError, match=r"vehicle 2: could not set GUID_OPTIONS = 9 \(echoed 1: Param write denied "
+                                           r"\(GUID_OPTIONS\)\).*climb rate"):
         set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
     assert not v1.armed and not v2.armed and "arm" not in v1.log + v2.log
 

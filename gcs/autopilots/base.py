@@ -66,8 +66,10 @@ class Autopilot:
         if not links.set_param(vid, name, value, integer=integer):
             got = links.vehicles[vid].params.get(name)
             error = links.vehicles[vid].param_errors.get(name)
+            # ArduPilot says why in a STATUSTEXT ("Param write denied (NAME)", GCS_MAVLINK::handle_param_set)
+            said = [text for text in links.vehicles[vid].statustext if name in text]
             detail = (f"PARAM_ERROR {error}" if error is not None else
-                      f"echoed {got:g}" if got is not None else "no PARAM_VALUE echo")
+                      f"echoed {got:g}" + (f": {said[-1]}" if said else "") if got is not None else "no PARAM_VALUE echo")
             raise VehicleError(f"vehicle {vid}: could not set {name} = {value:g} ({detail}); {why}")
 
     def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> "ModeChange":
