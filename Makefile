@@ -1,24 +1,31 @@
 # Every target builds .venv (and reinstalls) when it is missing or pyproject.toml changed: the
 # package and its plots for the demo and the bench, the test tools on top for make test.
 # --no-compile: pip would byte-compile every module of every package at install (144 MB, most of it
-# pymavlink's dialects that nothing here imports). COMPILE does it instead, without those dialects
-# but with the one the code imports (v20 ardupilotmega). Python would compile the rest when first
+# the 40-odd pymavlink dialects). COMPILED does it instead, without those dialects but with the ones
+# the code imports: v20 ardupilotmega (our MAVLink), v10 and v20 "all" (pymavlink.mavutil's default,
+# loaded by the tlog and serial/TCP code and by MAVProxy). Python would compile the rest when first
 # imported and keep the result, but not where PYTHONDONTWRITEBYTECODE is set, as on these machines:
 # then every process compiled numpy, numba, matplotlib, pymavlink and the project from source at
-# each start, 1.5 s of the 2.2 s it took to import the ground controller (0.7 s compiled), and
-# every plant and ground controller a test starts is such a process (docs/performance.md).
+# each start (importing the plant: 2.6-3.2 s, 0.6-0.8 s compiled), and every plant and ground
+# controller a test starts is such a process (docs/performance.md, "Byte-compiled modules").
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
+# Compiled after the install they follow, and again when this file changes (no reinstall for that).
+COMPILED := $(VENV)/.compiled
+TEST_COMPILED := $(VENV)/.compiled-test
 # The venv's site-packages, asked of its Python when the recipe line runs (it may not exist before).
 SITE    = "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 COMPILE = $(PY) -m compileall -q -j 0
-# A third-party file that does not compile is left to Python (it would fail as it does on import).
+# A third-party file that does not compile is left to Python (it would fail as it does on import);
+# compileall -q prints only such errors, to stdout.
 COMPILE_SITE = $(COMPILE) -x 'pymavlink/dialects/' $(SITE) > /dev/null || true
-# The project's own modules, compiled again wherever a source changed (compileall skips the rest).
-COMPILE_PROJECT = $(COMPILE) gcs protocol sitl_plant bench > /dev/null
+DIALECTS = __init__.py v10/__init__.py v10/all.py v20/__init__.py v20/ardupilotmega.py v20/all.py
+# The project's own modules, compiled again wherever a source changed (compileall skips the rest);
+# a syntax error stops the target here, with its message.
+COMPILE_PROJECT = $(COMPILE) gcs protocol sitl_plant bench
 
 .PHONY: test bench demo demo-lockstep paper clean
 
@@ -26,9 +33,12 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet --no-compile -e '.[plots]'
-	$(COMPILE_SITE)
-	cd $(SITE)/pymavlink/dialects && $(CURDIR)/$(PY) -m compileall -q __init__.py v20/__init__.py v20/ardupilotmega.py > /dev/null
 	touch $(STAMP)
+
+$(COMPILED): $(STAMP) Makefile
+	$(COMPILE_SITE)
+	cd $(SITE)/pymavlink/dialects && "$(CURDIR)/$(PY)" -m compileall -q $(DIALECTS)
+	touch $(COMPILED)
 
 # MAVProxy (one test runs it as a third-party ground station) without its declared dependencies:
 # vtk (565 MB) and opencv (290 MB) are for its map and GUI modules, which the test never loads; the
@@ -36,14 +46,17 @@ $(STAMP): pyproject.toml
 $(TEST_STAMP): $(STAMP)
 	$(PY) -m pip install --quiet --no-compile -e '.[test]'
 	$(PY) -m pip install --quiet --no-compile --no-deps 'MAVProxy>=1.8'
-	$(COMPILE_SITE)
 	touch $(TEST_STAMP)
 
-test: $(TEST_STAMP)
+$(TEST_COMPILED): $(TEST_STAMP) $(COMPILED)
+	$(COMPILE_SITE)
+	touch $(TEST_COMPILED)
+
+test: $(TEST_COMPILED)
 	$(COMPILE_PROJECT)
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+bench: $(COMPILED)
 	$(COMPILE_PROJECT)
 	$(PY) -m bench.timing
 	$(PY) -m bench.plant_step
@@ -57,15 +70,15 @@ bench: $(STAMP)
 	$(PY) -m bench.profile_figures --runs bench/results/wire
 
 # The main job: start sitl-plant, fly the paper's figure-eight in real time, write runs/<date-time>/.
-demo: $(STAMP)
+demo: $(COMPILED)
 	$(COMPILE_PROJECT)
 	$(VENV)/bin/gcs demo
 
-demo-lockstep: $(STAMP)
+demo-lockstep: $(COMPILED)
 	$(COMPILE_PROJECT)
 	$(VENV)/bin/gcs demo --lockstep
 
-paper: $(STAMP)
+paper: $(COMPILED)
 	$(COMPILE_PROJECT)
 	$(PY) -m bench.paper_example --out bench/results
 
