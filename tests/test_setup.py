@@ -91,7 +91,7 @@ class FakeVehicle(threading.Thread):
                 value = struct.unpack("<i", struct.pack("<f", value))[0]
             self.log.append(f"set {name}={value:g}")
             if name in self.behaviour.get("refuse_params", ()):
-                return  # the answer to a name the firmware does not have: none (ArduPilot before PARAM_ERROR)
+                return  # no answer at all: a name an older ArduPilot does not have, or every echo lost on the link
             if name in self.behaviour.get("deny_params", ()) and name in self.params:
                 # GCS_MAVLINK::handle_param_set (GCS_Param.cpp), a parameter not settable over MAVLink:
                 # "Param write denied", and the unchanged value echoed

@@ -63,13 +63,20 @@ class Autopilot:
     def require_param(links: VehicleLinks, vid: int, name: str, value: float, why: str, integer: bool = False) -> None:
         """Set ``name`` (an INT32 parameter with ``integer``) and see it echoed with that value;
         VehicleError (the set-up stops) otherwise."""
+        texts_before = len(links.vehicles[vid].statustext)
         if not links.set_param(vid, name, value, integer=integer):
             got = links.vehicles[vid].params.get(name)
             error = links.vehicles[vid].param_errors.get(name)
-            # ArduPilot says why in a STATUSTEXT ("Param write denied (NAME)", GCS_MAVLINK::handle_param_set)
-            said = [text for text in links.vehicles[vid].statustext if name in text]
-            detail = (f"PARAM_ERROR {error}" if error is not None else
-                      f"echoed {got:g}" + (f": {said[-1]}" if said else "") if got is not None else "no PARAM_VALUE echo")
+            # ArduPilot says why in a STATUSTEXT, "Param write denied (NAME)", beside the unchanged value
+            # echoed (and, in newer versions, PARAM_ERROR PERMISSION_DENIED): GCS_MAVLINK::handle_param_set
+            said = [text for text in links.vehicles[vid].statustext[texts_before:] if f"({name})" in text]
+            why_not = f": {said[-1]}" if said else ""
+            if error is not None:
+                detail = f"PARAM_ERROR {error}{why_not}"
+            elif got is not None:
+                detail = f"echoed {got:g}{why_not}"
+            else:
+                detail = "no PARAM_VALUE echo"
             raise VehicleError(f"vehicle {vid}: could not set {name} = {value:g} ({detail}); {why}")
 
     def set_mode(self, links: VehicleLinks, vid: int, what: str, *params: float) -> "ModeChange":
