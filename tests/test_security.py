@@ -318,7 +318,7 @@ def test_a_second_publisher_read_first_after_a_stall_is_not_taken_for_a_restarte
         inputs = zenoh_link.PlantStateSubscriber(hub, zenoh_link.DEFAULT_PREFIX, 3)
         waiting = {"payload": _Waiting(), "links": _Waiting()}
         inputs._payload_sub, inputs._links_sub = waiting["payload"], waiting["links"]
-        inputs.PUBLISHER_TAKEOVER_S = 0.2  # the stall below outlasts it, as a 1.2 s one outlasts 1 s
+        inputs.PUBLISHER_TAKEOVER_S = 0.5  # the stalls below outlast it, as a 1.2 s one outlasts 1 s
 
         def put(session, seq):
             payload, links = _samples(seq)
@@ -330,18 +330,29 @@ def test_a_second_publisher_read_first_after_a_stall_is_not_taken_for_a_restarte
             put(plant, seq)
         inputs.poll()
         assert inputs.publisher == str(plant.zid()) and inputs.payload.header.seq == 3
-        time.sleep(0.3)  # the stall: nothing read
+        time.sleep(0.6)  # the stall: nothing read
         put(other, 10 ** 6)
         put(plant, 4)
         inputs.poll()
         assert inputs.publisher == str(plant.zid()) and inputs.publisher_changes == 0
         assert inputs.payload.header.seq == 4 and inputs.links.header.seq == 4
         assert inputs.foreign_samples == 2 and inputs.foreign_publishers == {str(other.zid()): 2}
-        time.sleep(0.3)  # the plant gone: a read with nothing of it
+        time.sleep(0.6)  # the plant gone: a read with nothing of it
         put(restarted, 1)
         inputs.poll()
         assert inputs.publisher == str(restarted.zid()) and inputs.publisher_changes == 1
         assert inputs.payload.header.seq == 1
+        # Silent again; then one read with links from one new session and the payload from another.
+        # The links (read first) move the subscriber; the other session is then a second publisher.
+        time.sleep(0.6)
+        payload, _ = _samples(7)
+        _, links = _samples(9)
+        waiting["links"].samples.append(SimpleNamespace(payload=links, timestamp=other.new_timestamp()))
+        waiting["payload"].samples.append(SimpleNamespace(payload=payload, timestamp=plant.new_timestamp()))
+        inputs.poll()
+        assert inputs.publisher == str(other.zid()) and inputs.publisher_changes == 2
+        assert inputs.links.header.seq == 9 and inputs.payload is None  # the restarted one's payload is not kept
+        assert inputs.foreign_publishers[str(plant.zid())] == 1
         inputs.close()
 
 
