@@ -36,13 +36,17 @@ def fly(n: int, rate_hz: float, out: Path) -> dict:
                             out=out, plots=False, progress=False, initial_position=START))
     plant = json.loads((out / "plant_stats.json").read_text())
     periods = int(round((plant["flight_ended_s"] - plant["flight_started_s"]) * rate_hz)) if plant.get("flight_ended_s") else 0
-    missed = s["missed_control_periods"] or 0
-    lat = s["loop_latency_ms"]
+    missed = s.get("missed_control_periods") or 0
+    # A flight that crashed or never finished its trajectory has no RMS, and may have no latency
+    # figures: it is a row that does not hold, not the end of the benchmark.
+    nan = float("nan")
+    lat = s.get("loop_latency_ms") or {"p50": nan, "p99": nan}
+    rms = s.get("payload_position_rms_m")
     holds = (s["outcome"] == "landed" and periods > 0 and missed <= MISSED_LIMIT * periods
              and lat["p99"] < 1000.0 / rate_hz)
-    return {"n": n, "rate_hz": rate_hz, "outcome": s["outcome"], "rms_mm": 1e3 * (s["payload_position_rms_m"] or float("nan")),
+    return {"n": n, "rate_hz": rate_hz, "outcome": s["outcome"], "rms_mm": nan if rms is None else 1e3 * rms,
             "latency_p50_ms": lat["p50"], "latency_p99_ms": lat["p99"], "missed": missed, "periods": periods,
-            "compute_p50_ms": s["compute_ms"]["p50"], "holds": holds}
+            "compute_p50_ms": (s.get("compute_ms") or {}).get("p50", nan), "holds": holds}
 
 
 def main(argv=None) -> int:
