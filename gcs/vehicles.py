@@ -315,14 +315,8 @@ class VehicleLinks:
             v.custom_mode = int(msg.custom_mode)
             v.autopilot = int(msg.autopilot)
         elif kind == "ATTITUDE_QUATERNION":
-            if msg.time_boot_ms < v.attitude_boot_ms - BOOT_RESTART_MS:
-                self._rebooted(v, f"ATTITUDE_QUATERNION stamped {msg.time_boot_ms} ms after {v.attitude_boot_ms} ms")
-            if msg.time_boot_ms <= v.attitude_boot_ms:
-                v.stale_samples += 1
+            if (arrival_ms := self._in_order(v, msg, v.attitude_boot_ms, rx.arrival_ns)) is None:
                 return
-            arrival_ms = self._arrival_ms(rx.arrival_ns)
-            if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
-                return self._future(v, msg, arrival_ms, rx.arrival_ns)
             attitude, rate = attitude_from_message(msg)
             if not all(math.isfinite(x) for x in (*attitude.flat, *rate)):
                 v.stale_samples += 1
@@ -331,14 +325,8 @@ class VehicleLinks:
             v.attitude_boot_ms, v.attitude_arrival_ns = int(msg.time_boot_ms), rx.arrival_ns
             v.attitude_arrival_ms = arrival_ms
         elif kind == "LOCAL_POSITION_NED":
-            if msg.time_boot_ms < v.position_boot_ms - BOOT_RESTART_MS:
-                self._rebooted(v, f"LOCAL_POSITION_NED stamped {msg.time_boot_ms} ms after {v.position_boot_ms} ms")
-            if msg.time_boot_ms <= v.position_boot_ms:
-                v.stale_samples += 1
+            if (arrival_ms := self._in_order(v, msg, v.position_boot_ms, rx.arrival_ns)) is None:
                 return
-            arrival_ms = self._arrival_ms(rx.arrival_ns)
-            if self._from_the_future(v, msg.time_boot_ms, arrival_ms):
-                return self._future(v, msg, arrival_ms, rx.arrival_ns)
             position, velocity = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
             if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
                 v.stale_samples += 1  # NaN or inf: not a position
@@ -398,6 +386,23 @@ class VehicleLinks:
                             _where(v.address), _where(rx.address))
         self._foreign(v, where, f"{_where(v.address)} silent {silent_s:.1f} s; it becomes the vehicle's address "
                                 "only once it answers the TIMESYNC sent there")
+
+    def _in_order(self, v: VehicleTelemetry, msg, newest_ms: int, arrival_ns: int) -> int | None:
+        """A stamped sample (``time_boot_ms``) against the newest of its kind taken, ``newest_ms``: its
+        arrival on the reference clock (ms) if it is to be taken, else None (stale, or from the future:
+        counted). A jump back over BOOT_RESTART_MS is a reboot, followed."""
+        boot_ms = msg.time_boot_ms
+        if boot_ms < newest_ms - BOOT_RESTART_MS:
+            self._rebooted(v, f"{msg.get_type()} stamped {boot_ms} ms after {newest_ms} ms")
+            newest_ms = -1  # every stream of the vehicle starts afresh
+        if boot_ms <= newest_ms:
+            v.stale_samples += 1
+            return None
+        arrival_ms = self._arrival_ms(arrival_ns)
+        if self._from_the_future(v, boot_ms, arrival_ms):
+            self._future(v, msg, arrival_ms, arrival_ns)
+            return None
+        return arrival_ms
 
     def _same_boot_clock(self, v: VehicleTelemetry, tc1_ns: int, arrival_ns: int) -> bool:
         """Whether a TIMESYNC answer's ``tc1`` (the vehicle's time, ns) is where the vehicle's clock
