@@ -120,6 +120,18 @@ class VehicleClock:
     # excesses it is the median of (observe_held_tick).
     lead_ms: int = 0
     excesses: deque = field(default_factory=lambda: deque(maxlen=LEAD_WINDOW))
+    # A lockstep flight's start (reference s; exact_from): answers to requests sent before it are not taken.
+    exact_from_s: float | None = None
+    exact_replies: int = 0
+
+    def exact_from(self, reference_s: float) -> None:
+        """From ``reference_s`` on, the reference time is a lockstep plant's held tick: exact. An
+        exchange begun before it and answered after it measured its round trip half on a clock that
+        ran with the wall clock and half on one that stood still, so it means nothing: it is
+        dropped, and the first exact answer replaces the exchanges made before. (One such answer,
+        delayed 40 ms by an impaired link into the flight, put a mapping 2.5 ms off in force in one
+        lockstep run and not in the next.)"""
+        self.exact_from_s = reference_s
 
     def on_reply(self, tc1_ns: int, ts1_ns: int, reply_reference_s: float) -> None:
         """A TIMESYNC answer to our request ``ts1_ns`` (reference ns), in at ``reply_reference_s``."""
@@ -127,6 +139,12 @@ class VehicleClock:
         round_trip = reply_reference_s - sent_s
         if not (math.isfinite(round_trip) and 0.0 <= round_trip < 5.0):
             return  # not one of ours, or from before a restart of the reference clock
+        if self.exact_from_s is not None:
+            if sent_s < self.exact_from_s - 1e-9:
+                return
+            if not self.exact_replies:
+                self.exchanges.clear()
+            self.exact_replies += 1
         self.exchanges.append((round_trip, tc1_ns / 1e9 - (sent_s + reply_reference_s) / 2.0))
         self.round_trips.append(round_trip)
         self.replies += 1

@@ -13,6 +13,8 @@ import os
 import select
 import time
 
+from protocol import zenoh_link
+
 GAP_INPUT_WAIT_S = 0.002  # the wait for a payload sample once a gap in them has begun
 # A vehicle's sample time on the reference clock is good to a millisecond or so (its stamp is in
 # whole ms, and the clock mapping is an estimate): it belongs to a tick within this of the tick's
@@ -66,11 +68,20 @@ class InputWaiting:
             else:
                 os.sched_yield()
 
+    def _tick_sent(self, lockstep_flying: bool) -> int | None:
+        """In a lockstep flight, the newest tick (ms) the plant has sent all of (its tick-end sample),
+        else None. Read before the poll whose inputs it vouches for: they were sent before it."""
+        return self.inputs.read_tick_end() if lockstep_flying else None
+
     def _complete_tick(self, payload):
         """Give the rest of this tick (links, attitudes) up to ``input_wait_s`` to arrive.
 
         Only vehicles whose telemetry kept up with the payload samples last cycle are waited for:
-        one that lags (a delayed link) will not catch up within the wait.
+        one that lags (a delayed link) will not catch up within the wait. In a lockstep flight the
+        plant says when it has sent all of the tick (protocol.zenoh_link, "tick end"): the wait is
+        then over at once, and the same in every run, where a vehicle's attitude is late or lost;
+        and unless every vehicle's attitude is in, it waits for that, so that what the cycle reads
+        (a lagging vehicle's sample, a position) does not depend on the processes' timing.
         """
         cfg = self.config
         tick_ms = int(round(payload.header.sim_time * 1000))
@@ -78,17 +89,23 @@ class InputWaiting:
         deadline = start + cfg.input_wait_s * 1e9
         lag_limit_ms = 1000.0 * self.period
         keeping_up = [v for v in self.vehicles if self.last_cycle_ms - v.attitude_time_ms < lag_limit_ms]
+        lockstep_flying = cfg.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING
         links_in_ns = None
         while True:
+            sent_ms = self._tick_sent(lockstep_flying)
             # Read what is already here before looking at the clock: a stall of this process must not
             # make it miss packets that arrived in time (it would make lockstep runs irreproducible).
             self._poll()
             link_sample = self.inputs.latest()[1]
             links_in = link_sample.header.seq >= payload.header.seq
-            if links_in and all(v.attitude_time_ms >= tick_ms - CLOCK_TOLERANCE_MS for v in keeping_up):
+            marked = sent_ms is not None  # the plant sends tick ends: the wait ends on them, not on a time
+            waited_for = self.vehicles if marked else keeping_up
+            if links_in and all(v.attitude_time_ms >= tick_ms - CLOCK_TOLERANCE_MS for v in waited_for):
+                return
+            if marked and sent_ms >= tick_ms:
                 return
             now = time.monotonic_ns()
-            if links_in and cfg.attitude_wait_s is not None:
+            if links_in and cfg.attitude_wait_s is not None and not marked:
                 # The plant sends a tick's attitudes before its Zenoh samples, so once those are in, an
                 # attitude still missing was lost or delayed on its link: a long wait only slows lockstep.
                 links_in_ns = links_in_ns or now
@@ -124,12 +141,16 @@ class InputWaiting:
         earliest_ms = tick_ms - CLOCK_TOLERANCE_MS - period_ms
         start = time.monotonic_ns()
         deadline = start + limit * 1e9
+        lockstep_flying = self.config.lockstep and self.inputs.latest()[0].header.phase == zenoh_link.PHASE_FLYING
         while True:
+            sent_ms = self._tick_sent(lockstep_flying)
             self._poll()  # read before the clock, as in _complete_tick
             payload = self.inputs.latest()[0]
             sample_ms = int(round(payload.header.sim_time * 1000))
             if payload.header.seq > self.last_payload_seq and sample_ms > self.last_cycle_ms and sample_ms >= earliest_ms:
                 return True
+            if sent_ms is not None and sent_ms >= tick_ms - CLOCK_TOLERANCE_MS:
+                return False  # the plant has sent all of that tick, and no payload sample of it came
             if time.monotonic_ns() >= deadline:
                 return False
             self._pause(start)

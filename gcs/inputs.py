@@ -33,7 +33,10 @@ class InputHealth:
         """``times`` maps input name -> newest sample time (s, reference clock); returns name -> age (s),
         measured from ``now`` (default the newest time given)."""
         now = max(times.values()) if now is None else now
-        ages = {name: now - t for name, t in times.items()}
+        # To the microsecond: the times are whole ms of a clock that may be seconds from zero, and their
+        # differences as floats lie a few 1e-16 s either side of the ms, as far from zero as it happens
+        # to be; an age of exactly stale_after_s was then stale in one lockstep run and not in the next.
+        ages = {name: round(now - t, 6) for name, t in times.items()}
         for name, age in ages.items():
             stale = age > self.stale_after_s
             if stale != self.stale[name]:

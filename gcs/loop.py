@@ -45,7 +45,7 @@ from .landing import EndSequence
 from .lost_vehicles import LostVehicleHold
 from .metrics import FlightLog
 from .position_integral import PositionIntegral
-from .predictor import align_vehicles, predict
+from .predictor import align_vehicles, predict, whole_ticks
 from .trajectory import Hover, named
 from .vehicles import VehicleLinks
 
@@ -183,6 +183,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             else:  # no payload sample for this tick: fly on the vehicles' telemetry, payload predicted
                 self.counts["fallback_cycles"] += 1
                 state_ms = newest_attitude_ms
+                if self.config.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
+                    state_ms = self._on_tick_grid(state_ms, int(round(payload.header.sim_time * 1000)))
             self._expect_next_tick(state_ms, new_payload)
             self.in_gap = not new_payload
             phase = payload.header.phase
@@ -196,8 +198,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             # Flight time of the state used: the payload sample's (exact, from the plant's step count),
             # moved on by how far the vehicles' tick is past it in a cycle without a payload sample.
             t = payload.header.flight_time
-            if not new_payload:
-                t += state_ms / 1000.0 - payload.header.sim_time
+            if not new_payload:  # in whole ms: from the plant's times as floats the sum fell on either side of a ms
+                t += (state_ms - int(round(payload.header.sim_time * 1000))) / 1000.0
             times = self._times(payload, link_sample)
             held = self.config.lockstep and new_payload and phase == zenoh_link.PHASE_FLYING
             now = reference_now(times, self.vehicle_names, CLOCK_TOLERANCE_MS / 1e3, held)
@@ -225,6 +227,16 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             self._say(t, "Zenoh: plant present again (liveliness token back)")
         self.plant_present = present
 
+    def _on_tick_grid(self, mapped_ms: int, tick_ms: int) -> int:
+        """A vehicle's sample time in a lockstep flight, moved onto the plant's ticks (``tick_ms`` is one)
+        where it is within the clock mapping's tolerance of one: the plant sends its telemetry on its
+        ticks, and a fallback cycle flown at a time a millisecond off one (the mapping's error, which
+        differs from run to run) made lockstep runs through a gap in the payload samples differ."""
+        period_ms = int(round(self.period * 1000))
+        ticks = int(round((mapped_ms - tick_ms) / period_ms))
+        on_grid = tick_ms + ticks * period_ms
+        return on_grid if abs(mapped_ms - on_grid) <= CLOCK_TOLERANCE_MS else mapped_ms
+
     def _measure_clock_leads(self, tick_ms: int) -> None:
         """A lockstep tick the plant holds: how far each vehicle's clock mapping runs past it
         (:meth:`gcs.clocks.VehicleClock.observe_held_tick`)."""
@@ -244,6 +256,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         """
         synced = [vid for vid in self.ids if self.links.vehicles[vid].clock.synced]
         before = {vid: self.links.vehicles[vid].clock.replies for vid in synced}
+        for vid in self.ids:
+            self.links.vehicles[vid].clock.exact_from(self.inputs.latest()[0].header.sim_time)
         self.links.request_timesync(synced)
         deadline = time.monotonic() + CLOCK_SYNC_WAIT_S
         started = time.monotonic()
@@ -308,6 +322,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                 # then the whole state over the payload sample's own age.
                 resolution = CLOCK_TOLERANCE_MS / 1e3 + 1e-9
                 lag = np.array([ages[f"vehicle {vid}"] - ages["payload"] for vid in self.ids])
+                if self.config.lockstep and phase == zenoh_link.PHASE_FLYING:
+                    lag = whole_ticks(lag, self.period, resolution)
                 lag[lag <= resolution] = 0.0
                 now = align_vehicles(measured, lag)
                 if ages["payload"] > resolution:

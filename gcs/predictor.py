@@ -21,6 +21,21 @@ from .control import Controller
 from .trajectory import ReferenceSample
 
 
+def whole_ticks(lag_s: np.ndarray, period_s: float, tolerance_s: float) -> np.ndarray:
+    """Lags ``(n,)`` s behind a lockstep plant's payload sample, each rounded to whole control periods
+    where it is within ``tolerance_s`` of one.
+
+    The plant's telemetry leaves on its ticks, so a vehicle's sample is a whole number of ticks old;
+    what is not is the clock mapping's error (a millisecond or so: before the flight's first exact
+    TIMESYNC exchange is answered over a delayed link, the mapping is one made while the plant ran
+    in real time). Uncorrected, that error moved each attitude by a different sub-millisecond
+    amount from run to run: one of the reasons lockstep runs over a delayed link differ
+    (docs/faults.md, "Lockstep with impairment").
+    """
+    ticks = np.round(lag_s / period_s) * period_s
+    return np.where(np.abs(lag_s - ticks) <= tolerance_s, ticks, lag_s)
+
+
 def align_vehicles(state: SystemState, lag_s: np.ndarray) -> SystemState:
     """Bring each vehicle's attitude forward by its lag ``(n,)`` s behind the payload sample, along its rate."""
     lag = np.maximum(np.asarray(lag_s, dtype=float), 0.0)

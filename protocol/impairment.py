@@ -134,6 +134,8 @@ def parse(spec: str | None, vehicle_ids=()) -> ImpairmentPlan:
             raise ImpairmentSpecError(f"{item!r}: expected key=value")
         name, value = (s.strip() for s in item.split("=", 1))
         if name == "seed":
+            if not value.isdigit():  # numpy's generators take no negative seed (nor "abc", as int() would say)
+                raise ImpairmentSpecError(f"{item!r}: the seed is a whole number >= 0")
             plan.seed = int(value)
             continue
         m = _ITEM.match(name)
@@ -201,69 +203,77 @@ class ImpairmentCounters:
         return dict(self.__dict__)
 
 
-def merged_counters(counters: list[ImpairmentCounters]) -> dict:
-    """The sum of several links' counters (one direction carried on several random streams)."""
-    total = ImpairmentCounters()
-    for c in counters:
-        for key, value in c.as_dict().items():
-            setattr(total, key, getattr(total, key) + value)
-    return total.as_dict()
-
-
 class ImpairedLink:
     """Applies one :class:`Impairment` to a stream of packets on the caller's clock.
 
-    ``offer(packet, now, flight_time)`` returns ``[(release_time, packet), ...]``: zero
+    ``offer(packet, now, flight_time, kind)`` returns ``[(release_time, packet), ...]``: zero
     entries when dropped, two when duplicated. ``flight_time`` places blackouts.
+
+    Each ``kind`` of packet (the plant passes the MAVLink message id) has a random stream of its
+    own, and its own Gilbert-Elliott state: then a message that is sent on the wall clock's time
+    (heartbeats, a stream whose phase was set while the plant was held) cannot shift the draws of
+    one sent every tick, and lockstep runs with loss repeat. Loss, jitter and bursts are as
+    often on each kind as on one shared stream; what a per-kind stream does not model is a burst
+    that takes every kind of message at once.
     """
 
     def __init__(self, impairment: Impairment, seed: int, stream: int):
         self.impairment = impairment
         self._seed = (seed, stream)
-        self.rng = np.random.default_rng([seed, stream])
+        self._restarts = 0
+        self._streams: dict = {}  # kind -> [generator, Gilbert-Elliott bad state]
         self.counters = ImpairmentCounters()
-        self._bad = False  # Gilbert-Elliott state
 
     def restart_random_stream(self) -> None:
         """Start the random draws over (counters are kept): the plant does so when the flight
         starts, so that how much traffic the set-up took on the wall clock does not shift them."""
-        self.rng = np.random.default_rng([*self._seed, 1])
-        self._bad = False
+        self._restarts += 1
+        self._streams.clear()
 
-    def _lost(self) -> bool:
+    def _stream(self, kind) -> list:
+        stream = self._streams.get(kind)
+        if stream is None:
+            key = [*self._seed, self._restarts, 0 if kind is None else int(kind) + 1]
+            stream = self._streams[kind] = [np.random.default_rng(key), False]
+        return stream
+
+    def _lost(self, stream: list) -> bool:
         imp = self.impairment
         if imp.loss <= 0:
             return False
+        rng = stream[0]
         if imp.burst <= 1.0:
-            return bool(self.rng.random() < imp.loss)
+            return bool(rng.random() < imp.loss)
         # Gilbert-Elliott: every packet in the bad state is lost; mean bad run = burst,
         # stationary share of bad = loss.
         leave_bad = 1.0 / imp.burst
         enter_bad = min(1.0, imp.loss * leave_bad / max(1e-12, 1.0 - imp.loss))
-        self._bad = (self.rng.random() >= leave_bad) if self._bad else (self.rng.random() < enter_bad)
-        return self._bad
+        stream[1] = (rng.random() >= leave_bad) if stream[1] else (rng.random() < enter_bad)
+        return stream[1]
 
-    def offer(self, packet, now: float, flight_time: float | None = None) -> list:
+    def offer(self, packet, now: float, flight_time: float | None = None, kind: int | None = None) -> list:
         imp = self.impairment
         c = self.counters
         c.offered += 1
         if flight_time is not None and any(start <= flight_time < end for start, end in imp.blackouts):
             c.dropped_blackout += 1
             return []
-        if self._lost():
+        stream = self._stream(kind)
+        if self._lost(stream):
             c.dropped_loss += 1
             return []
+        rng = stream[0]
         delay = imp.delay
         if imp.jitter > 0:
-            delay = max(0.0, delay + self.rng.uniform(-imp.jitter, imp.jitter))
-        if imp.reorder > 0 and self.rng.random() < imp.reorder:
+            delay = max(0.0, delay + rng.uniform(-imp.jitter, imp.jitter))
+        if imp.reorder > 0 and rng.random() < imp.reorder:
             delay += imp.reorder_gap
             c.reordered += 1
         if delay > 0:
             c.delayed += 1
         out = [(now + delay, packet)]
-        if imp.duplicate > 0 and self.rng.random() < imp.duplicate:
-            out.append((now + delay + self.rng.uniform(0.0, 0.001), packet))
+        if imp.duplicate > 0 and rng.random() < imp.duplicate:
+            out.append((now + delay + rng.uniform(0.0, 0.001), packet))
             c.duplicated += 1
         c.passed += 1
         return out

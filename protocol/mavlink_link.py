@@ -238,6 +238,16 @@ _V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
 _SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
 
 
+def message_id(frame: bytes) -> int | None:
+    """The message id in a MAVLink frame's header (v2: 24 bits at bytes 7-9; v1: byte 5), or None
+    for bytes too short to be a frame's or without a start marker. The frame is not checked."""
+    if len(frame) >= 10 and frame[0] == _V2:
+        return frame[7] | frame[8] << 8 | frame[9] << 16
+    if len(frame) >= 6 and frame[0] == _V1:
+        return frame[5]
+    return None
+
+
 class StreamDecoder:
     """MAVLink frames out of a byte stream (TCP, serial), where a frame may span reads.
 

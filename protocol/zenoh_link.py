@@ -4,7 +4,7 @@ No autopilot measures the payload or the links, so the plant publishes them
 (a motion-capture system or onboard link encoders would in a lab). Layout v1,
 little-endian, one sample per message::
 
-    header  "<4sHHQddHH"  magic b"PSTL", version 1, kind (1 payload, 2 links),
+    header  "<4sHHQddHH"  magic b"PSTL", version 1, kind (1 payload, 2 links, 3 tick end),
                           seq (u64), sim_time_s (f64, since plant start),
                           flight_time_s (f64, since the flight began; 0 while held),
                           phase (u16: 0 held, 1 flying, 2 crashed, 3 landed), count (u16: links)
@@ -12,6 +12,13 @@ little-endian, one sample per message::
                   (body to NED), Omega0 (3, rad/s body)
     links body    count records of 3+3+1 f64 and 1 u32: q (unit, NED), omega (rad/s NED),
                   tension (N, > 0 taut), slack_events (u32, times the tension went <= 0)
+    tick end      the header alone (count 0), on ``<prefix>/lockstep/tick_end``: a plant in lockstep
+                  has sent all of a tick (its MAVLink, its samples, whatever a link delayed to it)
+
+The tick-end sample is lockstep's, not a measurement's: no impairment touches it, and a ground
+controller in lockstep waits for it instead of a wall-clock time wherever a tick's input may not
+come (a lost or delayed attitude, a lost payload sample). A wait on the wall clock there made
+lockstep runs over impaired links depend on the two processes' timing.
 
 A sample with a wrong magic, version, kind, size or a non-finite number raises
 :class:`CodecError` when decoded.
@@ -32,7 +39,7 @@ from .geometry import quaternion_to_rotation, rotation_to_quaternion
 
 MAGIC = b"PSTL"
 VERSION = 1
-KIND_PAYLOAD, KIND_LINKS = 1, 2
+KIND_PAYLOAD, KIND_LINKS, KIND_TICK_END = 1, 2, 3
 PHASE_HELD, PHASE_FLYING, PHASE_CRASHED, PHASE_LANDED = 0, 1, 2, 3
 PHASE_NAMES = {PHASE_HELD: "held", PHASE_FLYING: "flying", PHASE_CRASHED: "crashed", PHASE_LANDED: "landed"}
 
@@ -83,6 +90,7 @@ class Keys:
     alive: str      # liveliness: the plant is ready (kernels compiled, sockets bound) and publishing
     starting: str   # liveliness: the plant is up but not ready yet (compiling its kernels on first use)
     gcs_active: str  # liveliness, below it ``<vehicle id>/<Zenoh id>``: a ground controller flies that vehicle
+    tick_end: str   # lockstep: the plant has sent all of a tick (module docstring)
 
     def active(self, vehicle_id: int, zid: str = "*") -> str:
         """The token key of ground controller ``zid`` flying ``vehicle_id`` (``*``: any)."""
@@ -92,8 +100,10 @@ class Keys:
 def keys(prefix: str = DEFAULT_PREFIX) -> Keys:
     """Key expressions of one plant: ``<prefix>/payload``, ``<prefix>/links``, the liveliness
     tokens ``<prefix>/alive`` (ready) and ``<prefix>/starting`` (up, not ready yet), and the ground
-    controllers' claims ``<prefix>/gcs/active/<vehicle id>/<Zenoh id>``."""
-    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive", f"{prefix}/starting", f"{prefix}/gcs/active")
+    controllers' claims ``<prefix>/gcs/active/<vehicle id>/<Zenoh id>``, and lockstep's
+    ``<prefix>/lockstep/tick_end``."""
+    return Keys(f"{prefix}/payload", f"{prefix}/links", f"{prefix}/alive", f"{prefix}/starting", f"{prefix}/gcs/active",
+                f"{prefix}/lockstep/tick_end")
 
 
 def encode_payload(h: Header, x0, v0, R0, Omega0) -> bytes:
@@ -108,6 +118,18 @@ def encode_links(h: Header, q, omega, tension, slack_events) -> bytes:
     rec = np.empty(n, dtype=_LINK)
     rec["q"], rec["omega"], rec["tension"], rec["slack_events"] = q, omega, tension, slack_events
     return _HEADER.pack(MAGIC, VERSION, KIND_LINKS, h.seq, h.sim_time, h.flight_time, h.phase, n) + rec.tobytes()
+
+
+def encode_tick_end(h: Header) -> bytes:
+    return _HEADER.pack(MAGIC, VERSION, KIND_TICK_END, h.seq, h.sim_time, h.flight_time, h.phase, 0)
+
+
+def decode_tick_end(data: bytes) -> Header:
+    data = bytes(data)
+    h, count = _header(data, KIND_TICK_END)
+    if len(data) != _HEADER.size or count != 0:
+        raise CodecError(f"tick-end sample of {len(data)} bytes (count {count}): it is the header alone")
+    return h
 
 
 def _header(data: bytes, kind: int) -> tuple[Header, int]:
@@ -329,7 +351,9 @@ class PlantStateSubscriber:
         self.presence = PlantPresence(session, prefix)
         self._payload_sub = session.declare_subscriber(k.payload, zenoh.handlers.RingChannel(self.RING_DEPTH))
         self._links_sub = session.declare_subscriber(k.links, zenoh.handlers.RingChannel(self.RING_DEPTH))
-        self._subs = [self._payload_sub, self._links_sub]
+        self._tick_end_sub = session.declare_subscriber(k.tick_end, zenoh.handlers.RingChannel(self.RING_DEPTH))
+        self.tick_end_ms: int | None = None  # the newest tick a lockstep plant has sent all of (read_tick_end)
+        self._subs = [self._payload_sub, self._links_sub, self._tick_end_sub]
 
     def poll(self) -> bool:
         """Decode every sample waiting; True if a newer payload or link sample came."""
@@ -345,6 +369,18 @@ class PlantStateSubscriber:
             self.payload, self.payload_arrival_ns = payload, time.monotonic_ns()
             self.payload_stamp_s = stamp.get_time().timestamp() if stamp is not None else None
         return links is not None or payload is not None
+
+    def read_tick_end(self) -> int | None:
+        """Read the waiting tick-end samples of a lockstep plant (module docstring); the newest tick it has
+        sent all of (plant time, whole ms), None before the first. Read it *before* the tick's other
+        inputs: they were all sent before it, so a read of them after this one finds them."""
+        for source, header, _ in self._waiting(self._tick_end_sub, decode_tick_end):
+            if not self._from_publisher(source):
+                continue
+            tick_ms = int(round(header.sim_time * 1000))
+            if self.tick_end_ms is None or tick_ms > self.tick_end_ms:
+                self.tick_end_ms = tick_ms
+        return self.tick_end_ms
 
     def _waiting(self, subscriber, decode) -> list:
         """Every valid sample waiting on ``subscriber``, in arrival order: (its publisher, the decoded
@@ -394,6 +430,7 @@ class PlantStateSubscriber:
                             (now - self._publisher_heard_ns) / 1e9)
                 self.publisher_changes += 1
                 self.payload = self.links = None  # the old publisher's: not to be compared with the new one's
+                self.tick_end_ms = None
             self.publisher = source
         self._publisher_heard_ns = now
         return True

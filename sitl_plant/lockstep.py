@@ -81,7 +81,8 @@ class Lockstep:
         while not self._stop.is_set():
             self._process_inbox()
             # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
-            candidates = [i for i, v in enumerate(self.vehicles) if v.armed] if flying else list(range(len(self.vehicles)))
+            candidates = ([i for i, v in enumerate(self.vehicles) if v.armed and not self._disarm_asked[i]] if flying
+                          else list(range(len(self.vehicles))))
             answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
             # Vehicles the ground controller answered last tick are expected now; one it has stopped
             # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.

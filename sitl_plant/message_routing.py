@@ -14,7 +14,7 @@ import queue
 import select
 import time
 
-from protocol.mavlink_link import waiting_datagrams
+from protocol.mavlink_link import mavlink, message_id, waiting_datagrams
 
 # Bounded work under a flood of datagrams (ours are a dozen per tick): the receiving thread reads at
 # most RECEIVE_BURST from a socket before the next, queues at most INBOX_LIMIT, and the main loop
@@ -71,15 +71,19 @@ class MessageRouting:
             for rx in self.endpoints[i].decode(data, address, arrival_ns):
                 if guard is not None and not guard.admit(rx):
                     continue
-                if rx.message.get_type() == "SET_ATTITUDE_TARGET":
+                kind = rx.message.get_type()
+                if kind == "SET_ATTITUDE_TARGET":
                     stamp = self._answered_tick(i, rx.message)
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
                     self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
+                elif kind == "COMMAND_LONG" and rx.message.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                    # Counted on arrival too: a delayed uplink keeps the vehicle armed for a while after the
+                    # ground controller has stopped commanding it, and lockstep must not wait for it meanwhile.
+                    self._disarm_asked[i] = rx.message.param1 == 0
                 if self._uplinks is None:
                     self._handle(i, rx)
                     continue
-                link = self._uplinks[i][0 if rx.message.get_type() == "SET_ATTITUDE_TARGET" else 1]
-                for release, item in link.offer(rx, self.sim_time, self._flight_time()):
+                for release, item in self._uplinks[i].offer(rx, self.sim_time, self._flight_time(), rx.message.get_msgId()):
                     if release <= self.sim_time + 1e-12:
                         self._handle(i, item)
                     else:
@@ -144,7 +148,7 @@ class MessageRouting:
         if self._downlinks is None:
             self._release_mavlink(i, data, address, state_tick_ms)
             return
-        for release, item in self._downlinks[i].offer(data, self.sim_time, self._flight_time()):
+        for release, item in self._downlinks[i].offer(data, self.sim_time, self._flight_time(), message_id(data)):
             if release <= self.sim_time + 1e-12:
                 self._release_mavlink(i, item, address, state_tick_ms)
             else:

@@ -10,8 +10,6 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import impairment
-
 
 class PlantReport:
     """PlantServer's report (see the module docstring)."""
@@ -60,8 +58,7 @@ class PlantReport:
         ids = [int(v) for v in self.system.vehicle_ids]
         report = self.impairment_plan.as_dict(ids)
         report["counters"] = {
-            **{f"vehicle {v} up": impairment.merged_counters([link.counters for link in self._uplinks[i]])
-               for i, v in enumerate(ids)},
+            **{f"vehicle {v} up": self._uplinks[i].counters.as_dict() for i, v in enumerate(ids)},
             **{f"vehicle {v} down": self._downlinks[i].counters.as_dict() for i, v in enumerate(ids)},
             "zenoh": self._zenoh_impaired.counters.as_dict(),
         }

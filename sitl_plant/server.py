@@ -140,13 +140,11 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self.impairment_plan = plan
         active = not plan.is_null
         ids = [int(v) for v in s.vehicle_ids]
-        # Two random streams per uplink: setpoints, which come once per tick, and the rest (heartbeats,
-        # commands and their retries), which the ground station times by its wall clock. One stream
-        # would let wall-clock traffic shift the setpoints' loss pattern, and lockstep runs with loss
-        # would not repeat.
-        self._uplinks = [(impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 2 * i),
-                          impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 20_000 + i))
-                         for i, v in enumerate(ids)] if active else None
+        # Each MAVLink message id has its own random stream on each link (protocol.impairment.ImpairedLink):
+        # heartbeats and commands, which the ground station times by its wall clock, and streams whose
+        # phase was set while the plant ran held, cannot shift the loss pattern of the setpoints and
+        # attitudes of a lockstep run.
+        self._uplinks = [impairment.ImpairedLink(plan.link(v, "up"), plan.seed, 2 * i) for i, v in enumerate(ids)] if active else None
         self._downlinks = [impairment.ImpairedLink(plan.link(v, "down"), plan.seed, 2 * i + 1) for i, v in enumerate(ids)] if active else None
         self._zenoh_impaired = impairment.ImpairedLink(plan.zenoh, plan.seed, 10_000) if active else None
         self.lockstep_timeout_s = lockstep_timeout_for(config.lockstep_timeout_s, active, bool(self.firmware_fleets))
@@ -154,8 +152,10 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self._incoming: list = []  # heap: (release sim time, order, vehicle, ReceivedMessage)
         self._order = itertools.count()
         self._raw_setpoint_tick = [-1] * n  # newest stamp of a setpoint datagram that reached each socket
+        self._disarm_asked = [False] * n  # the last arm/disarm command that reached each socket was a disarm
         self._awaiting_tick: int | None = None  # lockstep: a payload sample of this tick was released to the GCS
         self._released_tick = -1  # the newest tick whose payload sample was released
+        self._pub_tick_end = None  # lockstep: the tick-end publisher, declared in run()
         self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
         self._step_ns: list = []  # wall time of each flying physics step (incl. the autopilot)
         self._tick_ns: list = []  # wall time of each telemetry tick
@@ -199,6 +199,9 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             congestion = zenoh.CongestionControl.BLOCK if cfg.lockstep else zenoh.CongestionControl.DROP
             self._pub_payload = session.declare_publisher(keys.payload, congestion_control=congestion, express=True)
             self._pub_links = session.declare_publisher(keys.links, congestion_control=congestion, express=True)
+            # Lockstep: after all of each tick (protocol.zenoh_link, "tick end"); unimpaired, it is no measurement.
+            self._pub_tick_end = (session.declare_publisher(keys.tick_end, congestion_control=congestion, express=True)
+                                  if self.config.lockstep else None)
             receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
             receiver.start()
             # Said before the token goes up: whoever sees the plant ready can read where its vehicles are
@@ -234,11 +237,14 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         step_index = 0
         while not self._stop.is_set():
             self._process_inbox()
-            if step_index % self.steps_per_tick == 0:
+            tick_step = step_index % self.steps_per_tick == 0
+            if tick_step:
                 t0 = time.perf_counter_ns()
                 self._tick()
                 self._tick_ns.append(time.perf_counter_ns() - t0)
             self._flush()
+            if tick_step and self._pub_tick_end is not None:
+                self._pub_tick_end.put(self._tick_end_sample(), timestamp=self._session.new_timestamp())
             if self._locked() and self._awaiting_tick is not None:
                 self._wait_for_setpoints(self._awaiting_tick)
                 next_wall = time.monotonic()
@@ -267,7 +273,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         clock (commands, retries, held telemetry), and its traffic must not shift them."""
         if self._uplinks is None:
             return
-        for link in [*itertools.chain.from_iterable(self._uplinks), *self._downlinks, self._zenoh_impaired]:
+        for link in [*self._uplinks, *self._downlinks, self._zenoh_impaired]:
             link.restart_random_stream()
 
     def _physics_step(self):
@@ -373,7 +379,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             prev = max(self._tick_sent_ns)
             # a control period is missed when some armed vehicle got no setpoint computed from its state
             self.stats.ticks_without_setpoint += int(any((prev, v.index) not in self._tick_answered
-                                                         for v in self.vehicles if v.armed))
+                                                         for v in self.vehicles if v.armed and not self._disarm_asked[v.index]))
         st = self.state
         s = self.system
         self._update_tensions()
@@ -384,25 +390,29 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         boot_ms = [v.clock.boot_ms(self.sim_time) for v in self.vehicles]
         attitude = [(i, self.endpoints[i].pack(mavlink.MAVLink_attitude_quaternion_message(boot_ms[i], *quats[i], *st.Omega[i])),
                      addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
+        xi = vehicle_positions(s.attach, s.link_length, st)
+        vi = vehicle_velocities(s.attach, s.link_length, st)
+        # The positions go before the Zenoh samples too: a cycle that rebuilds the links from them
+        # (links stale) must find this tick's in every run, not as the processes' timing falls.
+        positions = [(i, self.endpoints[i].pack(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i])),
+                      addresses[i]) for i in range(s.n) if self._due(i, LOCAL_POSITION_NED_ID)]
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         for i, data, address in attitude:  # the ground controller's inputs first
             self._send(i, data, address, tick_ms)
+        for i, data, address in positions:
+            self._send(i, data, address)
         self._put((payload_bytes, link_bytes, self._session.new_timestamp()), tick_ms)
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
             self._tick_answered = {a for a in self._tick_answered if a[0] in self._tick_sent_ns}
-        xi = vehicle_positions(s.attach, s.link_length, st)
-        vi = vehicle_velocities(s.attach, s.link_length, st)
         for i, v in enumerate(self.vehicles):
             address, endpoint = addresses[i], self.endpoints[i]
             send = lambda m, i=i, a=address, endpoint=endpoint: self._send(i, endpoint.pack(m), a)
             v.update(self.sim_time, send)
             if self.guards[i] is not None and not v.armed:
                 self.guards[i].vehicle_disarmed()  # landed or a failsafe: nobody flies it now
-            if self._due(i, LOCAL_POSITION_NED_ID):
-                send(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i]))
             if self._due(i, ATTITUDE_TARGET_ID) and (target := v.attitude_target(boot_ms[i])) is not None:
                 send(target)
             if self._due(i, HEARTBEAT_ID):
@@ -426,6 +436,9 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             self._next_emit[key] = max(due_at + interval / 1e6, self.sim_time) if due_at else self.sim_time + interval / 1e6
             return True
         return False
+
+    def _tick_end_sample(self) -> bytes:
+        return zenoh_link.encode_tick_end(zenoh_link.Header(self.stats.ticks, self.sim_time, self._flight_time() or 0.0, self.phase))
 
     def _zenoh_samples(self) -> tuple[bytes, bytes]:
         st = self.state

@@ -36,6 +36,7 @@ def test_spec_scopes_units_and_overrides():
 @pytest.mark.parametrize("spec, message", [
     ("delay=fast", "expected a time"), ("loss=120%", "outside"), ("v7.loss=1%", "no vehicle with id 7"),
     ("blackout=5", r"START\+LENGTH"), ("wobble=3", "unknown key"), ("loss", "key=value"), ("burst=0.5", "at least 1"),
+    ("seed=-1", "whole number >= 0"), ("seed=x", "whole number >= 0"),
 ])
 def test_bad_specs_are_rejected_with_the_item_named(spec, message):
     with pytest.raises(ImpairmentSpecError, match=message):
@@ -44,6 +45,25 @@ def test_bad_specs_are_rejected_with_the_item_named(spec, message):
 
 def _run(link, count=20000, flight_time=None):
     return [link.offer(i, 0.0, flight_time) for i in range(count)]
+
+
+def test_each_kind_of_message_keeps_its_own_random_stream():
+    """Heartbeats and commands are sent on the wall clock, and a stream's phase is set while the plant
+    is held: their number before a given setpoint differs from run to run. With one random stream per
+    link that shifted every later setpoint's draw; each kind (the MAVLink message id) has its own."""
+    spec = parse("loss=30%,jitter=5ms,delay=10ms,duplicate=10%").link(1, "up")
+    alone, mixed = ImpairedLink(spec, 3, 0), ImpairedLink(spec, 3, 0)
+    setpoints_alone = [alone.offer(i, 0.0, kind=82) for i in range(500)]
+    setpoints_mixed = []
+    for i in range(500):
+        for _ in range(i % 3):  # other traffic in between, more or less of it
+            mixed.offer("heartbeat", 0.0, kind=0)
+        setpoints_mixed.append(mixed.offer(i, 0.0, kind=82))
+    assert setpoints_mixed == setpoints_alone
+    assert 0.25 < sum(not o for o in setpoints_alone) / 500 < 0.35  # and they are random draws all the same
+    # The flight's start restarts every kind's stream: the set-up's traffic shifts nothing after it.
+    alone.restart_random_stream(), mixed.restart_random_stream()
+    assert [alone.offer(i, 1.0, kind=82) for i in range(50)] == [mixed.offer(i, 1.0, kind=82) for i in range(50)]
 
 
 def test_bernoulli_and_bursty_loss_rates():
@@ -186,3 +206,18 @@ def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
     # held near the stop point and closing on it (no integral on the unknown link before); measured
     # 0.375 m falling to 0.29 m (2026-12-23)
     assert error.max() < 0.45 and error[-1] < error[0], error
+
+
+def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path):
+    """MAVLink loss both ways and Zenoh loss: two lockstep runs fly the same, to the last bit. The plant
+    says when it has sent all of a tick (protocol.zenoh_link, "tick end"), so a lost sample or attitude
+    is known lost at once instead of after a wait on the wall clock, which the plant's own lockstep
+    timeout raced (90 lockstep timeouts of 0.5 s in 3 s of flight, and runs that parted, before it).
+    Over a delayed link they do not repeat bit for bit: docs/faults.md, "Lockstep and impairment"."""
+    runs = [_fly(tmp_path, f"run{k}", 2.0, "loss=10%,zenoh.loss=5%") for k in range(2)]
+    (first, a), (second, b) = runs
+    assert first["outcome"] == second["outcome"] == "landed"
+    assert first["input_counters"]["dead_reckoning_cycles"] > 10  # the lost payload samples were flown through
+    assert first["lockstep_timeouts"] == second["lockstep_timeouts"] == 0
+    for key in ("t", "x0", "q", "R", "thrust"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)

@@ -25,12 +25,12 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
 def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
     """Two lockstep cells flown two at a time, then one after the other: the same outcomes, margins
     and RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
-    0.3356 and 0.3239-0.3242 m. Lockstep flights with loss do not repeat bit for bit: two serial runs
-    of one cell differed by 1.2e-4 relative on an idle machine, the parallel and serial 20 ms cells by
-    1.3e-2 (0.3316 against 0.3275 m) in a CI run beside the rest of the suite, and by 5.5e-2 (0.3061
-    against 0.3239 m) in a serial suite run on 2026-12-23 (the loss pattern's timing against the
-    take-off, and which of the plant's and the ground controller's waits for a lost tick ends first;
-    docs/faults.md), so the RMS is compared to 0.1 relative, and the map (outcomes, margins) exactly."""
+    0.3356 and 0.3239-0.3242 m. The 0 ms cell (loss only) repeats bit for bit, beside another flight
+    or alone. The 20 ms cell does not: over a delayed link a TIMESYNC answer's timing depends on the
+    processes' timing (docs/faults.md, "Lockstep with impairment"); the parallel and serial 20 ms cells
+    differed by 1.3e-2 (0.3316 against 0.3275 m) in a CI run beside the rest of the suite, and by 5.5e-2
+    (0.3061 against 0.3239 m) in a serial suite run on 2026-12-23, so its RMS is compared to 0.1
+    relative, and the map (outcomes, margins) exactly."""
     runs = {}
     for workers in (2, 1):
         config = SweepConfig(delays_ms=(0, 20), losses_pct=(10,), compensation=(True,), duration_s=3.0,
@@ -44,5 +44,7 @@ def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
     assert parallel["margins_ms"] == serial["margins_ms"] == {"with_compensation": {"10%": 20}}
     for a, b in zip(parallel["cells"], serial["cells"]):
         assert (a["delay_ms"], a["loss_pct"]) == (b["delay_ms"], b["loss_pct"])
+        if a["delay_ms"] == 0:
+            assert a["rms_m"] == b["rms_m"], (a, b)
         assert abs(a["rms_m"] - b["rms_m"]) <= 0.1 * b["rms_m"], (a, b)
         assert 0.1 < a["rms_m"] < 1.0, a  # 3x the measured 0.34 m above; a take-off that went nowhere below

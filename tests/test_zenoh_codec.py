@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from protocol.geometry import so3_exp
-from protocol.zenoh_link import (PHASE_FLYING, CodecError, Header, decode_links, decode_payload, encode_links,
-                                 encode_payload)
+from protocol.zenoh_link import (PHASE_FLYING, CodecError, Header, decode_links, decode_payload, decode_tick_end,
+                                 encode_links, encode_payload, encode_tick_end)
 
 # seq 1, sim_time 0.5 s, flight_time 0.25 s, phase 1 (flying): the 36-byte "<4sHHQddHH" header
 # little-endian, IEEE doubles 0.5 = 0x3FE0..., 0.25 = 0x3FD0..., 1.0 = 0x3FF0..., 2.0 = 0x4000...
@@ -19,6 +19,8 @@ PAYLOAD_HEADER = bytes.fromhex("5053544c" "0100" "0100" "0100000000000000" "0000
                                "0100" "0000")
 LINKS_HEADER = bytes.fromhex("5053544c" "0100" "0200" "0100000000000000" "000000000000e03f" "000000000000d03f"
                              "0100" "0100")
+TICK_END = bytes.fromhex("5053544c" "0100" "0300" "0100000000000000" "000000000000e03f" "000000000000d03f"
+                         "0100" "0000")  # kind 3, count 0, no body
 ONE, TWO, ZERO = bytes.fromhex("000000000000f03f"), bytes.fromhex("0000000000000040"), bytes(8)
 # x0 = (1, 2, 0), v0 = 0, R0 = I (quaternion w, x, y, z = 1, 0, 0, 0), Omega0 = 0: 13 doubles, 104 bytes
 PAYLOAD_BODY = ONE + TWO + ZERO + ZERO * 3 + ONE + ZERO * 3 + ZERO * 3
@@ -42,6 +44,10 @@ def test_the_link_sample_is_byte_for_byte_the_documented_layout():
     assert data == LINKS_HEADER + LINK_BODY
     sample = decode_links(data, expected_links=1)
     assert sample.header == HEADER and sample.tension.tolist() == [2.0] and sample.slack_events.tolist() == [7]
+
+
+def test_the_tick_end_sample_is_the_header_alone():
+    assert encode_tick_end(HEADER) == TICK_END and decode_tick_end(TICK_END) == HEADER
 
 
 def test_round_trips_keep_every_value():
@@ -87,6 +93,9 @@ GOOD_LINKS = LINKS_HEADER + LINK_BODY
     (_replace(GOOD_LINKS, 36 + 24, "<d", float("nan")), decode_links, "non-finite value"),
     (_replace(GOOD_LINKS, 36 + 48, "<d", float("-inf")), decode_links, "non-finite value"),
     (_replace(GOOD_LINKS, 36 + 16, "<d", 1.1), decode_links, "not a unit vector"),
+    (GOOD_PAYLOAD, decode_tick_end, "sample kind 1, expected 3"),
+    (TICK_END + b"\0", decode_tick_end, "tick-end sample of 37 bytes"),
+    (_replace(TICK_END, 34, "<H", 1), decode_tick_end, r"\(count 1\)"),
 ])
 def test_every_malformed_sample_is_a_codec_error_saying_what_is_wrong(data, decode, message):
     with pytest.raises(CodecError, match=message):
