@@ -125,7 +125,8 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     and verified, each EKF with an absolute position), the paper's figure-eight from its start at rest,
     the return and the landing. Measured: 1.60 cm RMS over [10, 20] s, 0 fallback and dead-reckoning
     cycles, 3 lockstep timeouts (the firmwares' clocks map 1-9 ms ahead of the plant's ticks:
-    gcs.clocks.VehicleClock.observe_held_tick); about 2 min here."""
+    gcs.clocks.VehicleClock.observe_held_tick); about 2 min here. 2026-12-24, with lockstep's tick end:
+    1.60 cm, 1 lockstep timeout, 51-60 s."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_ardupilot"), system_name="lee2014_ardupilot",
                                   record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   duration_s=20.0, lockstep=True, out=tmp_path, plots=False, progress=False,
@@ -152,7 +153,8 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     firmwares", floor 5 cm): COM_OBL_RC_ACT set and verified, the pre-arm setpoint stream, OFFBOARD,
     arming, the paper's figure-eight from its start at rest, the return and the landing, disarmed.
     Measured with lee2014_px4's attitude lead at 0.95 / MC_*_P: 2.26 and 2.85 cm RMS over [10, 20] s
-    (4.43 and 4.85 cm at the full 1 / P), no dead reckoning, 5-7 lockstep timeouts; about a minute."""
+    (4.43 and 4.85 cm at the full 1 / P), no dead reckoning, 5-7 lockstep timeouts; about a minute.
+    2026-12-24, with lockstep's tick end: 2.65 cm, 1 lockstep timeout, 25 s."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=20.0,
                                   record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   lockstep=True, out=tmp_path, plots=False, progress=False,
