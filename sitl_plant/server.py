@@ -392,17 +392,25 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
                      addresses[i]) for i in range(s.n) if self._due(i, ATTITUDE_QUATERNION_ID)]
         xi = vehicle_positions(s.attach, s.link_length, st)
         vi = vehicle_velocities(s.attach, s.link_length, st)
-        # The positions go before the Zenoh samples too: a cycle that rebuilds the links from them
-        # (links stale) must find this tick's in every run, not as the processes' timing falls.
-        positions = [(i, self.endpoints[i].pack(mavlink.MAVLink_local_position_ned_message(boot_ms[i], *xi[i], *vi[i])),
-                      addresses[i]) for i in range(s.n) if self._due(i, LOCAL_POSITION_NED_ID)]
+
+        def send_positions():
+            for i in range(s.n):
+                if self._due(i, LOCAL_POSITION_NED_ID):
+                    self._send(i, self.endpoints[i].pack(mavlink.MAVLink_local_position_ned_message(
+                        boot_ms[i], *xi[i], *vi[i])), addresses[i])
+
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
         for i, data, address in attitude:  # the ground controller's inputs first
             self._send(i, data, address, tick_ms)
-        for i, data, address in positions:
-            self._send(i, data, address)
+        if self.config.lockstep:
+            # In lockstep the positions go before the Zenoh samples too: a cycle that rebuilds the links
+            # from them (links stale) must find this tick's in every run, not as the processes' timing
+            # falls. In real time they follow the samples, which are worth more the sooner they leave.
+            send_positions()
         self._put((payload_bytes, link_bytes, self._session.new_timestamp()), tick_ms)
+        if not self.config.lockstep:
+            send_positions()
         if len(self._tick_sent_ns) > 2000:
             for k in sorted(self._tick_sent_ns)[:1000]:
                 del self._tick_sent_ns[k]
