@@ -184,7 +184,10 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                 self.counts["fallback_cycles"] += 1
                 state_ms = newest_attitude_ms
                 if self.config.lockstep and payload.header.phase == zenoh_link.PHASE_FLYING:
-                    state_ms = self._on_tick_grid(state_ms, int(round(payload.header.sim_time * 1000)))
+                    # onto the plant's ticks, as a lag is below: the mapping's error differs from run to run
+                    tick_ms = int(round(payload.header.sim_time * 1000))
+                    state_ms = tick_ms + int(whole_ticks(np.array([state_ms - tick_ms]), round(self.period * 1000),
+                                                         CLOCK_TOLERANCE_MS)[0])
             self._expect_next_tick(state_ms, new_payload)
             self.in_gap = not new_payload
             phase = payload.header.phase
@@ -226,16 +229,6 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         if present and (new_losses or not self.plant_present):
             self._say(t, "Zenoh: plant present again (liveliness token back)")
         self.plant_present = present
-
-    def _on_tick_grid(self, mapped_ms: int, tick_ms: int) -> int:
-        """A vehicle's sample time in a lockstep flight, moved onto the plant's ticks (``tick_ms`` is one)
-        where it is within the clock mapping's tolerance of one: the plant sends its telemetry on its
-        ticks, and a fallback cycle flown at a time a millisecond off one (the mapping's error, which
-        differs from run to run) made lockstep runs through a gap in the payload samples differ."""
-        period_ms = int(round(self.period * 1000))
-        ticks = int(round((mapped_ms - tick_ms) / period_ms))
-        on_grid = tick_ms + ticks * period_ms
-        return on_grid if abs(mapped_ms - on_grid) <= CLOCK_TOLERANCE_MS else mapped_ms
 
     def _measure_clock_leads(self, tick_ms: int) -> None:
         """A lockstep tick the plant holds: how far each vehicle's clock mapping runs past it

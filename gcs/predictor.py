@@ -23,7 +23,8 @@ from .trajectory import ReferenceSample
 
 def whole_ticks(lag_s: np.ndarray, period_s: float, tolerance_s: float) -> np.ndarray:
     """Lags ``(n,)`` s behind a lockstep plant's payload sample, each rounded to whole control periods
-    where it is within ``tolerance_s`` of one.
+    where it is within ``tolerance_s`` of one (any unit, the same for all three: the flight loop also
+    moves a fallback cycle's tick, in ms, onto the plant's ticks with it).
 
     The plant's telemetry leaves on its ticks, so a vehicle's sample is a whole number of ticks old;
     what is not is the clock mapping's error (a millisecond or so: before the flight's first exact
