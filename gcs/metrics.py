@@ -57,6 +57,8 @@ class TrackingErrors:
     payload_attitude_error_max : max of Psi_0 = 1/2 ||R0 - R0d||²
     link_direction_error_max : max over links of Psi_q = 1/2 ||q_i - q_id||²
     vehicle_attitude_error_max : max over vehicles of Psi_i = 1/2 ||R_i - R_ic||²
+    vehicle_attitude_error_rms_rad : RMS over vehicles and samples of the angle between R_i and R_ic
+        (a growing oscillation of the link and attitude loops shows as this growing from window to window)
     min_tension_n : smallest link tension, N
     window_s : (start, end) of the window
     """
@@ -66,6 +68,7 @@ class TrackingErrors:
     payload_attitude_error_max: float
     link_direction_error_max: float
     vehicle_attitude_error_max: float
+    vehicle_attitude_error_rms_rad: float
     min_tension_n: float
     window_s: tuple
 
@@ -91,12 +94,15 @@ def tracking_errors(log: FlightLog, start_s: float, end_s: float | None = None) 
     if not np.any(sel):
         raise ValueError(f"no samples in [{start_s}, {end}] s")
     dx = np.linalg.norm(log.x0[sel] - log.x0_des[sel], axis=1)
+    psi_i = rotation_distance(log.R_des[sel], log.R[sel])
+    vehicle_angle = np.arccos(np.clip(1.0 - 0.5 * psi_i, -1.0, 1.0))  # Psi = 2 (1 - cos angle)
     return TrackingErrors(
         payload_position_rms_m=float(np.sqrt(np.mean(dx**2))),
         payload_position_max_m=float(dx.max()),
         payload_attitude_error_max=float(rotation_distance(log.R0_des[sel], log.R0[sel]).max()),
         link_direction_error_max=float(direction_distance(log.q_des[sel], log.q[sel]).max()),
-        vehicle_attitude_error_max=float(rotation_distance(log.R_des[sel], log.R[sel]).max()),
+        vehicle_attitude_error_max=float(psi_i.max()),
+        vehicle_attitude_error_rms_rad=float(np.sqrt(np.mean(vehicle_angle**2))),
         min_tension_n=float(log.tension[sel].min()),
         window_s=(float(start_s), float(end)),
     )

@@ -86,6 +86,7 @@ def test_tracking_errors_of_a_hand_worked_log():
     assert errors.payload_attitude_error_max == pytest.approx(2 * (1 - math.cos(0.1)), rel=1e-9)
     assert errors.link_direction_error_max == pytest.approx(1 - math.cos(0.2), rel=1e-9)
     assert errors.vehicle_attitude_error_max == pytest.approx(2 * (1 - math.cos(0.05)), rel=1e-9)
+    assert errors.vehicle_attitude_error_rms_rad == pytest.approx(0.05, rel=1e-9)
     assert errors.min_tension_n == 0.25
     assert errors.window_s == (1.0, 3.0)
     # the whole log: the 5 m and 7 m rows and the -9 N tensions count now
@@ -94,6 +95,23 @@ def test_tracking_errors_of_a_hand_worked_log():
     assert whole.window_s == (0.0, 4.0)
     with pytest.raises(ValueError, match=r"no samples in \[4.5, 5.0\] s"):
         tracking_errors(log, 4.5, 5.0)
+
+
+def test_the_vehicle_attitude_rms_is_over_every_vehicle_and_sample_of_the_angle():
+    """Vehicle i (1, 2, 3) off its command by i * 0.01 rad at t = 0 and by 0.1 rad (vehicle 1, about
+    another axis) or nothing at t = 1: RMS sqrt((0.01^2 + 0.02^2 + 0.03^2 + 0.1^2) / 6) = 0.04301... rad;
+    the window [1, 1] only sqrt(0.1^2 / 3). Commands that are not the identity count the same."""
+    t = np.array([0.0, 1.0])
+    log = _log(t, np.zeros((2, 3)), None, r_tilt=0.0, q_tilt=0.0, vehicle_tilt=0.0)
+    command = _rotation((0.2, -1.0, 0.4), 0.9)
+    log.R_des[:] = command
+    for i in range(3):
+        log.R[0, i] = command @ _rotation((1, 0, 0), 0.01 * (i + 1))
+        log.R[1, i] = command
+    log.R[1, 0] = command @ _rotation((0, 1, 1), 0.1)
+    both = tracking_errors(log, 0.0, 1.0).vehicle_attitude_error_rms_rad
+    assert both == pytest.approx(math.sqrt((0.01**2 + 0.02**2 + 0.03**2 + 0.1**2) / 6), rel=1e-7)
+    assert tracking_errors(log, 1.0, 1.0).vehicle_attitude_error_rms_rad == pytest.approx(0.1 / math.sqrt(3), rel=1e-7)
 
 
 def test_the_summary_judges_the_trajectorys_last_ten_seconds_only_when_flown_to_its_end():
