@@ -1,9 +1,11 @@
-"""Shared test fixtures: random states and an independent Newton-Euler model."""
+"""Shared test fixtures: random states, an independent Newton-Euler model, and how a figure-eight
+flight's attitude-tracking error grows from one period to the next."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from gcs.metrics import tracking_errors
 from protocol.geometry import E3, cross, hat, normalize, so3_exp
 from protocol.state import SystemState, vehicle_positions
 from protocol.system import System
@@ -84,3 +86,18 @@ def newton_euler_accelerations(system: System, state: SystemState, thrust, momen
     positions = vehicle_positions(rho, l, state)
     return dict(payload_accel=xdd0, payload_angular_accel=Wd0, link_angular_accel=omega_dot,
                 vehicle_angular_accel=vehicle_alpha, tension=tension, vehicle_accel=xdd, vehicle_position=positions)
+
+
+# A figure-eight flight's vehicles track their attitude commands no worse one period (10 s) later than
+# before: above 1, an oscillation of the link and attitude loops is growing. lee2014_px4 at k_omega 4:
+# 1.70 on the px4 profile, 2.27-2.40 on three real PX4s (it grew through the landing's hover and once
+# kept the payload off its stand); at k_omega 3: 0.88 and 0.81-0.83; the mixed fleet 0.95;
+# lee2014_ardupilot 0.99 on the ardupilot profile and 1.01 on three real ArduCopters (2026-12-24).
+ATTITUDE_ERROR_GROWTH_LIMIT = 1.25
+
+
+def attitude_error_growth(log) -> float:
+    """The vehicles' attitude-tracking error (RMS angle between each R_i and its command) over [15, 20] s
+    of a figure-eight against the same stretch of the eight one period earlier, [5, 10] s."""
+    return (tracking_errors(log, 15.0, 20.0).vehicle_attitude_error_rms_rad
+            / tracking_errors(log, 5.0, 10.0).vehicle_attitude_error_rms_rad)

@@ -12,6 +12,8 @@ from gcs.demo import DemoConfig, run_demo
 from gcs.metrics import FlightLog, tracking_errors
 from protocol.system import load_system
 
+from .helpers import ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth
+
 START = (0.0, 4.2, -0.5)  # the figure-eight's own start, at rest
 
 
@@ -26,6 +28,7 @@ def test_lee2014_ardupilot_flies_the_figure_eight_within_a_centimetre_and_lands_
     errors = tracking_errors(log, 10.0, 20.0)
     assert errors.payload_position_rms_m <= 0.01, errors  # the floor for this profile
     assert log.tension[log.t >= 2.0].min() > 0.0
+    assert attitude_error_growth(log) <= ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth(log)
     plant = json.loads((out / "plant_stats.json").read_text())
     assert plant["outcome"] == "landed"
     # ArduCopter refuses an ordinary disarm while it thinks it flies: the ground controller forced it.
@@ -50,6 +53,7 @@ def test_lee2014_px4_flies_the_figure_eight_within_five_centimetres_and_lands_di
     assert errors.payload_position_rms_m <= 0.05, errors  # the floor for this profile
     assert log.tension[log.t >= 2.0].min() > 0.0
     assert summary["input_counters"]["forced_disarms"] == 3  # PX4: "Disarming denied: not landed"
+    assert attitude_error_growth(log) <= ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth(log)
 
 
 def test_a_mixed_fleet_flies_the_figure_eight_within_five_centimetres(tmp_path):
@@ -61,3 +65,4 @@ def test_a_mixed_fleet_flies_the_figure_eight_within_five_centimetres(tmp_path):
     assert summary["outcome"] == "landed", summary["outcome"]
     assert errors.payload_position_rms_m <= 0.05, errors
     assert log.tension[log.t >= 2.0].min() > 0.0
+    assert attitude_error_growth(log) <= ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth(log)

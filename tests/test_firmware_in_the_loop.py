@@ -14,10 +14,12 @@ import pytest
 
 from bench.firmware_hover import CLIMB_M, fly_hover
 from gcs.demo import DemoConfig, run_demo
+from gcs.metrics import FlightLog
 from protocol.mavlink_link import UdpEndpoint, gcs_heartbeat, mavlink
 from protocol.system import load_system
 from sitl_plant.firmware import ARDUCOPTER, PX4_DIR
 
+from .helpers import ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth
 from .sitl_helpers import running_plant
 
 needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCopter SITL build at {ARDUCOPTER}")
@@ -137,6 +139,8 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     assert summary["payload_position_rms_m"] <= 0.02, summary["payload_position_rms_m"]
     log = np.load(tmp_path / "states.npz")
     assert log["tension"][log["t"] >= 2.0].min() > 0.0
+    growth = attitude_error_growth(FlightLog.load_npz(tmp_path / "states.npz"))
+    assert growth <= ATTITUDE_ERROR_GROWTH_LIMIT, growth  # 1.01 measured
     counters = summary["input_counters"]
     # A clock mapping taken for newer telemetry turned every cycle into a gap flown on dead reckoning
     # (1,000-1,900 cycles in the crashed runs); measured since: 0 or 1.
@@ -154,7 +158,11 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     arming, the paper's figure-eight from its start at rest, the return and the landing, disarmed.
     Measured with lee2014_px4's attitude lead at 0.95 / MC_*_P: 2.26 and 2.85 cm RMS over [10, 20] s
     (4.43 and 4.85 cm at the full 1 / P), no dead reckoning, 5-7 lockstep timeouts; about a minute.
-    2026-12-24, with lockstep's tick end: 2.65 cm, 1 lockstep timeout, 25 s."""
+    2026-12-24, with lockstep's tick end: 2.65 cm, 1 lockstep timeout, 25 s. Those gains (k_omega 4)
+    let a 1.3 Hz oscillation of links and attitudes grow through the flight (attitude error 2.3 times
+    larger one period later) and through the hover over the stand; 2 flights in 13 disarmed with the
+    payload 8-9 cm off the stand, one CI run 10 cm. At k_omega 3 (and the payload loop 3, 3.5):
+    2.63-3.08 cm in 4 flights, growth 0.81-0.83, each landed without a wait over the stand."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=20.0,
                                   record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   lockstep=True, out=tmp_path, plots=False, progress=False,
@@ -165,6 +173,8 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     assert summary["payload_position_rms_m"] <= 0.05, summary["payload_position_rms_m"]
     log = np.load(tmp_path / "states.npz")
     assert log["tension"][log["t"] >= 2.0].min() > 0.0
+    growth = attitude_error_growth(FlightLog.load_npz(tmp_path / "states.npz"))
+    assert growth <= ATTITUDE_ERROR_GROWTH_LIMIT, growth  # no oscillation growing on the real firmwares
     counters = summary["input_counters"]
     assert counters["dead_reckoning_cycles"] <= 5, counters
     assert counters["future_vehicle_samples"] == 0 and not any(counters["address_changes"].values()), counters
