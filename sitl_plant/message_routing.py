@@ -79,6 +79,7 @@ class MessageRouting:
                 elif kind == "COMMAND_LONG" and rx.message.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
                     # Counted on arrival too: a delayed uplink keeps the vehicle armed for a while after the
                     # ground controller has stopped commanding it, and lockstep must not wait for it meanwhile.
+                    # param1 0 is a disarm, 1 an arm (MAVLink common.xml, MAV_CMD_COMPONENT_ARM_DISARM, 400).
                     self._disarm_asked[i] = rx.message.param1 == 0
                 if self._uplinks is None:
                     self._handle(i, rx)
