@@ -203,6 +203,11 @@ class ImpairmentCounters:
         return dict(self.__dict__)
 
 
+# Marks a keyed packet's generator seed apart from every per-kind stream's (whose third entry is a
+# restart count, never this large).
+KEYED_DRAWS = 2**31
+
+
 class ImpairedLink:
     """Applies one :class:`Impairment` to a stream of packets on the caller's clock.
 
@@ -215,6 +220,11 @@ class ImpairedLink:
     one sent every tick, and lockstep runs with loss repeat. Loss, jitter and bursts are as
     often on each kind as on one shared stream; what a per-kind stream does not model is a burst
     that takes every kind of message at once.
+
+    A packet offered with a ``key`` (the plant passes the tick a setpoint answers, for setpoints that
+    answer the set-up's ticks) takes its draws from a generator of that key alone: its fate is then
+    the same whenever it arrives, and it moves no stream. Such a packet is lost with probability
+    ``loss`` on its own (no burst state: the set-up's traffic is no sequence worth modelling).
     """
 
     def __init__(self, impairment: Impairment, seed: int, stream: int):
@@ -237,12 +247,16 @@ class ImpairedLink:
             stream = self._streams[kind] = [np.random.default_rng(key), False]
         return stream
 
+    def _keyed_stream(self, kind, key: int) -> list:
+        """A one-packet stream, seeded by the packet's key: no Gilbert-Elliott state carries over."""
+        return [np.random.default_rng([*self._seed, KEYED_DRAWS, 0 if kind is None else int(kind) + 1, int(key) % 2**64]), None]
+
     def _lost(self, stream: list) -> bool:
         imp = self.impairment
         if imp.loss <= 0:
             return False
         rng = stream[0]
-        if imp.burst <= 1.0:
+        if imp.burst <= 1.0 or stream[1] is None:
             return bool(rng.random() < imp.loss)
         # Gilbert-Elliott: every packet in the bad state is lost; mean bad run = burst,
         # stationary share of bad = loss.
@@ -251,14 +265,15 @@ class ImpairedLink:
         stream[1] = (rng.random() >= leave_bad) if stream[1] else (rng.random() < enter_bad)
         return stream[1]
 
-    def offer(self, packet, now: float, flight_time: float | None = None, kind: int | None = None) -> list:
+    def offer(self, packet, now: float, flight_time: float | None = None, kind: int | None = None,
+              key: int | None = None) -> list:
         imp = self.impairment
         c = self.counters
         c.offered += 1
         if flight_time is not None and any(start <= flight_time < end for start, end in imp.blackouts):
             c.dropped_blackout += 1
             return []
-        stream = self._stream(kind)
+        stream = self._stream(kind) if key is None else self._keyed_stream(kind, key)
         if self._lost(stream):
             c.dropped_loss += 1
             return []

@@ -72,6 +72,7 @@ class MessageRouting:
                 if guard is not None and not guard.admit(rx):
                     continue
                 kind = rx.message.get_type()
+                stamp = None
                 if kind == "SET_ATTITUDE_TARGET":
                     stamp = self._answered_tick(i, rx.message)
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
@@ -84,11 +85,26 @@ class MessageRouting:
                 if self._uplinks is None:
                     self._handle(i, rx)
                     continue
-                for release, item in self._uplinks[i].offer(rx, self.sim_time, self._flight_time(), rx.message.get_msgId()):
+                for release, item in self._uplinks[i].offer(rx, self.sim_time, self._flight_time(), rx.message.get_msgId(),
+                                                            key=self._uplink_draw_key(stamp)):
                     if release <= self.sim_time + 1e-12:
                         self._handle(i, item)
                     else:
                         heapq.heappush(self._incoming, (release, next(self._order), i, item))
+
+    def _uplink_draw_key(self, stamp: int | None) -> int | None:
+        """The key of a setpoint's own impairment draws (``ImpairedLink.offer``), for one that answers a
+        tick before the flight's draws began; None (the kind's stream) otherwise.
+
+        The ground controller answers the set-up's ticks on the wall clock, so whether its answer to
+        the last of them arrives before the plant restarts its draws (the first tick in flight) or
+        after is a race: in lockstep the plant steps from that tick to the next in a fraction of a
+        millisecond. On the flight's stream that answer took the first draw in some runs and not in
+        others, and two runs with loss parted at the second cycle (a CI run's sweep: 0.3374 against
+        0.3356 m). Drawn by its stamp, its fate is the same in every run."""
+        if stamp is None or (self._flying_draws_from_ms is not None and stamp >= self._flying_draws_from_ms):
+            return None
+        return stamp
 
     def _relay_from_firmware(self, i, data, address):
         """A firmware vehicle's datagram: noted (its HEARTBEAT), passed on from the vehicle's socket."""

@@ -154,6 +154,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self._raw_setpoint_tick = [-1] * n  # newest stamp of a setpoint datagram that reached each socket
         self._disarm_asked = [False] * n  # the last arm/disarm command that reached each socket was a disarm
         self._awaiting_tick: int | None = None  # lockstep: a payload sample of this tick was released to the GCS
+        self._flying_draws_from_ms: int | None = None  # the first tick whose setpoints draw from the flight's streams
         self._released_tick = -1  # the newest tick whose payload sample was released
         self._pub_tick_end = None  # lockstep: the tick-end publisher, declared in run()
         self._first_arrival: dict = {}  # (tick_ms, vehicle) -> (state sent ns, setpoint arrival ns), monotonic
@@ -268,9 +269,12 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
                 if delay < -0.1:  # far behind (the machine stalled): resynchronize rather than sprint
                     next_wall = time.monotonic()
 
-    def _restart_impairment(self):
+    def _restart_impairment(self, tick_ms: int):
         """The links' random draws start at the flight's start: the set-up before it runs on the wall
-        clock (commands, retries, held telemetry), and its traffic must not shift them."""
+        clock (commands, retries, held telemetry), and its traffic must not shift them. Setpoints that
+        answer ticks before ``tick_ms`` may still arrive after this, or not, as the processes' timing
+        falls: they take draws of their own (``_uplink_draw_key``), so they cannot shift the new ones."""
+        self._flying_draws_from_ms = tick_ms
         if self._uplinks is None:
             return
         for link in [*self._uplinks, *self._downlinks, self._zenoh_impaired]:
@@ -374,7 +378,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         tick_ms = int(round(self.sim_time * 1000))
         flying = self.phase == zenoh_link.PHASE_FLYING
         if flying and self._step_index == self._flight_start_step + self.steps_per_tick:
-            self._restart_impairment()  # the first tick of telemetry in flight
+            self._restart_impairment(tick_ms)  # the first tick of telemetry in flight
         if flying and self._tick_sent_ns:
             prev = max(self._tick_sent_ns)
             # a control period is missed when some armed vehicle got no setpoint computed from its state

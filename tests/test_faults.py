@@ -66,6 +66,22 @@ def test_each_kind_of_message_keeps_its_own_random_stream():
     assert [alone.offer(i, 1.0, kind=82) for i in range(50)] == [mixed.offer(i, 1.0, kind=82) for i in range(50)]
 
 
+def test_a_keyed_packet_has_the_same_fate_whenever_it_comes_and_shifts_no_stream():
+    """The plant keys a setpoint that answers a set-up tick by that tick: whether it arrives before the
+    flight's draws restart or after is the processes' race, and must change neither its own fate nor
+    the flight's draws (a CI run's sweep cell parted at the second cycle so, loss only)."""
+    spec = parse("loss=50%,jitter=5ms").link(1, "up")
+    early, late, untouched = ImpairedLink(spec, 3, 0), ImpairedLink(spec, 3, 0), ImpairedLink(spec, 3, 0)
+    fates_early = [early.offer(k, 0.0, kind=82, key=4500 + 5 * k) for k in range(40)]  # before the restart
+    for link in (early, late, untouched):
+        link.restart_random_stream()
+    fates_late = [late.offer(k, 0.0, kind=82, key=4500 + 5 * k) for k in range(40)]  # after it
+    assert fates_early == fates_late
+    assert 10 < sum(not f for f in fates_early) < 30  # random all the same: about half lost
+    flight = [untouched.offer(i, 1.0, kind=82) for i in range(50)]
+    assert [early.offer(i, 1.0, kind=82) for i in range(50)] == [late.offer(i, 1.0, kind=82) for i in range(50)] == flight
+
+
 def test_bernoulli_and_bursty_loss_rates():
     bern = ImpairedLink(parse("loss=10%").link(1, "up"), 0, 0)
     drops = np.array([len(o) == 0 for o in _run(bern)])

@@ -137,9 +137,9 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     assert summary["outcome"] == "landed", (summary["outcome"], summary["input_events"], plant["outcome"])
     assert tuple(summary["window_s"]) == (10.0, 20.0)
     assert summary["payload_position_rms_m"] <= 0.02, summary["payload_position_rms_m"]
-    log = np.load(tmp_path / "states.npz")
-    assert log["tension"][log["t"] >= 2.0].min() > 0.0
-    growth = attitude_error_growth(FlightLog.load_npz(tmp_path / "states.npz"))
+    log = FlightLog.load_npz(tmp_path / "states.npz")
+    assert log.tension[log.t >= 2.0].min() > 0.0
+    growth = attitude_error_growth(log)
     assert growth <= ATTITUDE_ERROR_GROWTH_LIMIT, growth  # 1.01 measured
     counters = summary["input_counters"]
     # A clock mapping taken for newer telemetry turned every cycle into a gap flown on dead reckoning
@@ -171,9 +171,9 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     assert summary["outcome"] == "landed", (summary["outcome"], summary["input_events"], plant["outcome"])
     assert tuple(summary["window_s"]) == (10.0, 20.0)
     assert summary["payload_position_rms_m"] <= 0.05, summary["payload_position_rms_m"]
-    log = np.load(tmp_path / "states.npz")
-    assert log["tension"][log["t"] >= 2.0].min() > 0.0
-    growth = attitude_error_growth(FlightLog.load_npz(tmp_path / "states.npz"))
+    log = FlightLog.load_npz(tmp_path / "states.npz")
+    assert log.tension[log.t >= 2.0].min() > 0.0
+    growth = attitude_error_growth(log)
     assert growth <= ATTITUDE_ERROR_GROWTH_LIMIT, growth  # no oscillation growing on the real firmwares
     counters = summary["input_counters"]
     assert counters["dead_reckoning_cycles"] <= 5, counters

@@ -25,8 +25,9 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
 def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
     """Two lockstep cells flown two at a time, then one after the other: the same outcomes, margins
     and RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
-    0.3356 and 0.3239-0.3242 m. The 0 ms cell (loss only) repeats bit for bit, beside another flight
-    or alone. The 20 ms cell does not: over a delayed link a TIMESYNC answer's timing depends on the
+    0.3374 and 0.3276-0.3396 m. The 0 ms cell (loss only) repeats bit for bit, beside another flight
+    or alone (a CI run gave it 0.3374 against 0.3356 m before the set-up's last setpoints took draws of
+    their own: docs/faults.md, "Lockstep with impairment"). The 20 ms cell does not: over a delayed link a TIMESYNC answer's timing depends on the
     processes' timing (docs/faults.md, "Lockstep with impairment"); the parallel and serial 20 ms cells
     differed by 1.3e-2 (0.3316 against 0.3275 m) in a CI run beside the rest of the suite, and by 5.5e-2
     (0.3061 against 0.3239 m) in a serial suite run on 2026-12-23, so its RMS is compared to 0.1
