@@ -11,6 +11,7 @@ through it).
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -94,9 +95,9 @@ def _plant(procs, net, tmp_path, *args):
     return procs.start(net["plant"], "plant", argv)
 
 
-def _fly(net, tmp_path, name, port, *args) -> list[str]:
+def _fly(net, tmp_path, name, port, *args, quiet=True) -> list[str]:
     return [sys.executable, "-m", "gcs.cli", "fly", "--bind", f"{net['gcs'].address}:{port}", *_zenoh_client(net),
-            "-q", "--summary", str(tmp_path / f"{name}.json"), "--log-npz", str(tmp_path / f"{name}.npz"), *args]
+            *(["-q"] if quiet else []), "--summary", str(tmp_path / f"{name}.json"), "--log-npz", str(tmp_path / f"{name}.npz"), *args]
 
 
 def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused(net, tmp_path):
@@ -137,15 +138,34 @@ def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused
     assert summary["input_counters"]["zenoh_presence_losses"] == 0
 
 
-# Long enough that the restart, 3 s of wall time into the flight, falls inside it with a second of
-# flight after it at the lockstep speeds seen here (2.5x real time idle: the restart near 7.5 s; a
-# loaded machine is slower, so earlier). At 8 s the restart came back at 7.8 s (2026-12-17).
-RESTART_FLIGHT_S = 12.0
+# The router is stopped at RESTART_AT_S of flight time, read from the ground controller's progress
+# line. It was 3 s of wall time, which a fast lockstep run had nearly flown through: the plant's token
+# came back at 11.69 s of a 12 s flight, leaving no second after it to measure (a suite run of
+# 2026-12-24). Measured since 2026-12-17: the token back 0.15 s of flight time after it went in
+# lockstep (the plant holds its clock meanwhile), 1.27-1.77 s in real time (docs/deployment.md).
+RESTART_AT_S = 3.0
+RESTART_FLIGHT_S = 10.0
+PROGRESS_TIME = re.compile(rb"t = +(-?[0-9.]+) s")
+
+
+def _wait_for_flight_time(proc, log: Path, flight_s: float, timeout_s: float) -> float:
+    """Until the ground controller's progress line (one a second of flight time: gcs.loop) says
+    ``flight_s`` or later; its flight time then. Fails with the log if the process exits first."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        times = [float(t) for t in PROGRESS_TIME.findall(log.read_bytes())]
+        if times and times[-1] >= flight_s:
+            return times[-1]
+        if proc.poll() is not None:
+            raise AssertionError(f"exited with {proc.returncode} before flight time {flight_s:g} s:\n{log.read_text()}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"flight time {flight_s:g} s not reached within {timeout_s:g} s:\n{log.read_text()}")
+        time.sleep(0.01)
 
 
 def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, list, list, FlightLog, str]:
-    """A 12 s figure-eight whose router is stopped (SIGTERM), 3 s of wall time into the flight, and
-    started again. Checks what holds in either mode (``gcs fly`` exits 0, both sides say landed, the
+    """A RESTART_FLIGHT_S figure-eight whose router is stopped (SIGTERM) at RESTART_AT_S of flight
+    time (the ground controller's progress line), and started again. Checks what holds in either mode (``gcs fly`` exits 0, both sides say landed, the
     plant's token flagged gone once and back once) and returns the summary, the plant's stats, the
     times gone and back, the ground controller's log, and a line of figures to print."""
     began = time.monotonic()
@@ -153,9 +173,10 @@ def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, lis
     try:
         router = _router(procs, net["router"])
         plant, plant_log = _plant(procs, net, tmp_path, *mode)
-        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", f"{RESTART_FLIGHT_S:g}", *mode))
+        gcs, gcs_log = procs.start(net["gcs"], "gcs", _fly(net, tmp_path, "gcs", GCS_PORT, "--duration", f"{RESTART_FLIGHT_S:g}",
+                                                           *mode, quiet=False))
         _wait_for_line(plant, plant_log, "flight started", PLANT_STARTUP_TIMEOUT_S)
-        time.sleep(3.0)
+        stopped_at_s = _wait_for_flight_time(gcs, gcs_log, RESTART_AT_S, 60)
         down = time.monotonic()
         router.send_signal(signal.SIGTERM)
         router.wait(timeout=10)
@@ -177,7 +198,7 @@ def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, lis
     assert summary["input_counters"]["zenoh_presence_losses"] == 1
     log = FlightLog.load_npz(tmp_path / "gcs.npz")
     timeouts = [v["setpoint_timeouts"] for v in stats["vehicles"]]
-    figures = (f"{stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; plant's token "
+    figures = (f"router stopped at flight time {stopped_at_s:.2f} s, {stopped - down:.2f} s from SIGTERM to exit, {up - stopped:.2f} s to listen again; plant's token "
                f"gone at flight time {gone[0]:.3f} s, back at {back[0]:.3f} s; events {[text for _, text in events]}; "
                f"dead-reckoned cycles {summary['input_counters']['dead_reckoning_cycles']}, lockstep timeouts "
                f"{stats['lockstep_timeouts']}, vehicle setpoint timeouts {timeouts}; test {elapsed:.1f} s")
@@ -185,7 +206,7 @@ def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, lis
 
 
 def test_router_restart_mid_flight_is_flagged_and_the_flight_recovers(net, tmp_path):
-    """12 s lockstep figure-eight; 3 s (wall) into the flight the router is stopped (SIGTERM) and
+    """Lockstep figure-eight; at RESTART_AT_S of flight the router is stopped (SIGTERM) and
     started again. The ground controller flags the plant's token gone and back (input events,
     ``zenoh_presence_losses``), the clients reconnect by themselves, the flight goes on and lands;
     the times and the error after are printed. In lockstep the plant holds its clock while no
