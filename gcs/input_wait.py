@@ -128,7 +128,11 @@ class InputWaiting:
         ``AP_HAL::millis()`` at sending: 4 ms apart on the SITL firmware in lockstep. PX4 answers
         with its lockstep time, up to a 4 ms sensor step behind the plant's tick. Waiting for a
         payload sample that late (in lockstep the plant holds it until we answer) stalled every other
-        tick for the whole wait.
+        tick for the whole wait. For the same reason, in lockstep a sample of the newest tick the
+        plant has sent all of (its tick end) is taken whatever tick the vehicles name: there is no
+        newer state, and a held plant sends none until it is answered (a firmware's mapping ran
+        13 ms ahead before a flight: docs/ground_controller_on_autopilots.md, "A chain of lockstep
+        timeouts").
         """
         # The last cycle had no payload sample; if that tick's sample came after all (late, not lost:
         # a firmware's attitude goes out while the plant is still stepping to the tick, before the
@@ -141,15 +145,18 @@ class InputWaiting:
         earliest_ms = tick_ms - CLOCK_TOLERANCE_MS - period_ms
         start = time.monotonic_ns()
         deadline = start + limit * 1e9
-        lockstep_flying = self.config.lockstep and self.inputs.latest()[0].header.phase == zenoh_link.PHASE_FLYING
+        lockstep = self.config.lockstep
+        lockstep_flying = lockstep and self.inputs.latest()[0].header.phase == zenoh_link.PHASE_FLYING
         while True:
-            sent_ms = self._tick_sent(lockstep_flying)
+            sent_ms = self.inputs.read_tick_end() if lockstep else None
             self._poll()  # read before the clock, as in _complete_tick
             payload = self.inputs.latest()[0]
             sample_ms = int(round(payload.header.sim_time * 1000))
-            if payload.header.seq > self.last_payload_seq and sample_ms > self.last_cycle_ms and sample_ms >= earliest_ms:
-                return True
-            if sent_ms is not None and sent_ms >= tick_ms - CLOCK_TOLERANCE_MS:
+            if payload.header.seq > self.last_payload_seq and sample_ms > self.last_cycle_ms:
+                # not yet commanded, and of the tick the vehicles name or of the plant's newest (docstring)
+                if sample_ms >= earliest_ms or sample_ms == sent_ms:
+                    return True
+            if lockstep_flying and sent_ms is not None and sent_ms >= tick_ms - CLOCK_TOLERANCE_MS:
                 return False  # the plant has sent all of that tick, and no payload sample of it came
             if time.monotonic_ns() >= deadline:
                 return False

@@ -208,6 +208,11 @@ class ImpairmentCounters:
 KEYED_DRAWS = 2**31
 
 
+def _kind_seed(kind) -> int:
+    """A packet kind's part of its stream's seed: 0 for packets of no kind, the message id + 1 otherwise."""
+    return 0 if kind is None else int(kind) + 1
+
+
 class ImpairedLink:
     """Applies one :class:`Impairment` to a stream of packets on the caller's clock.
 
@@ -243,13 +248,13 @@ class ImpairedLink:
     def _stream(self, kind) -> list:
         stream = self._streams.get(kind)
         if stream is None:
-            key = [*self._seed, self._restarts, 0 if kind is None else int(kind) + 1]
+            key = [*self._seed, self._restarts, _kind_seed(kind)]
             stream = self._streams[kind] = [np.random.default_rng(key), False]
         return stream
 
     def _keyed_stream(self, kind, key: int) -> list:
         """A one-packet stream, seeded by the packet's key: no Gilbert-Elliott state carries over."""
-        return [np.random.default_rng([*self._seed, KEYED_DRAWS, 0 if kind is None else int(kind) + 1, int(key) % 2**64]), None]
+        return [np.random.default_rng([*self._seed, KEYED_DRAWS, _kind_seed(kind), int(key) % 2**64]), None]
 
     def _lost(self, stream: list) -> bool:
         imp = self.impairment

@@ -145,6 +145,10 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     # A clock mapping taken for newer telemetry turned every cycle into a gap flown on dead reckoning
     # (1,000-1,900 cycles in the crashed runs); measured since: 0 or 1.
     assert counters["dead_reckoning_cycles"] <= 5, counters
+    # A cycle that named a tick the plant had not reached set off a lockstep timeout at every tick
+    # (docs/ground_controller_on_autopilots.md, "A chain of lockstep timeouts"): 311-600 cycles on the
+    # vehicles' telemetry and 6-37 timeouts in 3 runs of 12; since, 0 and 1 (the boot's).
+    assert counters["fallback_cycles"] <= 10 and plant["lockstep_timeouts"] <= 5, (counters, plant["lockstep_timeout_at_s"])
     # the real firmware's telemetry, mapped by TIMESYNC, never looks later than it arrived; nobody moved
     assert counters["future_vehicle_samples"] == 0 and not any(counters["address_changes"].values()), counters
     assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
