@@ -128,7 +128,8 @@ def test_gcs_fly_flies_three_arducopters_through_the_figure_eight_within_the_flo
     the return and the landing. Measured: 1.60 cm RMS over [10, 20] s, 0 fallback and dead-reckoning
     cycles, 3 lockstep timeouts (the firmwares' clocks map 1-9 ms ahead of the plant's ticks:
     gcs.clocks.VehicleClock.observe_held_tick); about 2 min here. 2026-12-24, with lockstep's tick end:
-    1.60 cm, 1 lockstep timeout, 51-60 s."""
+    1.60 cm, 1 lockstep timeout, 51-60 s; with the held plant's newest tick taken (sixth session):
+    1.61 cm, 1 lockstep timeout (the boot's), no fallback cycle, 56-69 s."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_ardupilot"), system_name="lee2014_ardupilot",
                                   record_mcap=False,  # run.mcap is tested once, in tests/test_recording.py
                                   duration_s=20.0, lockstep=True, out=tmp_path, plots=False, progress=False,
