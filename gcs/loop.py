@@ -220,13 +220,12 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         lockstep plant has sent all of (its tick end; the newest payload sample's tick if that is later).
 
         A firmware's telemetry maps ahead of the plant's ticks (ArduPilot stamps its attitude when it
-        sends it: 4 ms, up to 13 ms before the flight's first exact TIMESYNC exchange, measured), and
-        rounded onto the ticks it named one the plant had not reached. The plant, held at its tick,
-        takes a firmware vehicle's setpoint as the answer to the tick it last released (its
-        ``_answered_tick``), so it waited on; this loop took the next payload sample for a tick already
-        commanded and waited too, each until its 0.5 s ran out, and so on tick after tick: 34 lockstep
-        timeouts in a row at the start of one three-ArduCopter flight (17 s of wall time), 3-20
-        before it in others. No state can be newer than what the plant has sent."""
+        sends it), and rounded onto the ticks it named one the plant had not reached. The plant takes
+        a firmware vehicle's setpoint as the answer to the tick it last released, so it waited on for
+        one; this loop took the next payload sample for a tick already commanded and waited too, each
+        for its 0.5 s, tick after tick (docs/ground_controller_on_autopilots.md, "A chain of lockstep
+        timeouts"). No state can be newer than what the plant has sent.
+        """
         sent_ms = self.inputs.read_tick_end()
         if sent_ms is None:
             return state_ms
