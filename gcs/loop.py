@@ -188,8 +188,6 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                     tick_ms = int(round(payload.header.sim_time * 1000))
                     state_ms = tick_ms + int(whole_ticks(np.array([state_ms - tick_ms]), round(self.period * 1000),
                                                          CLOCK_TOLERANCE_MS)[0])
-                if self.config.lockstep:
-                    state_ms = self._no_later_than_sent(state_ms, payload)
             self._expect_next_tick(state_ms, new_payload)
             self.in_gap = not new_payload
             phase = payload.header.phase
@@ -214,22 +212,6 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             if self._end_sequence(t):
                 continue
             self._cycle(t, state_ms, payload, link_sample, ages, phase)
-
-    def _no_later_than_sent(self, state_ms: int, payload) -> int:
-        """A fallback cycle's tick (``state_ms``, from the vehicles' telemetry), held to the newest tick the
-        lockstep plant has sent all of (its tick end; the newest payload sample's tick if that is later).
-
-        A firmware's telemetry maps ahead of the plant's ticks (ArduPilot stamps its attitude when it
-        sends it), and rounded onto the ticks it named one the plant had not reached. The plant takes
-        a firmware vehicle's setpoint as the answer to the tick it last released, so it waited on for
-        one; this loop took the next payload sample for a tick already commanded and waited too, each
-        for its 0.5 s, tick after tick (docs/ground_controller_on_autopilots.md, "A chain of lockstep
-        timeouts"). No state can be newer than what the plant has sent.
-        """
-        sent_ms = self.inputs.read_tick_end()
-        if sent_ms is None:
-            return state_ms
-        return min(state_ms, max(sent_ms, int(round(payload.header.sim_time * 1000))))
 
     def _watch_presence(self, t: float) -> None:
         """Flag the plant's liveliness token going and coming back: Zenoh lost the path to the plant

@@ -16,7 +16,6 @@ from types import SimpleNamespace
 import pytest
 
 from gcs.input_wait import InputWaiting
-from gcs.loop import FlightLoop
 from protocol import zenoh_link
 
 
@@ -101,19 +100,3 @@ def test_without_tick_ends_a_sample_too_old_for_the_vehicles_tick_is_waited_past
                      lockstep=False)
     waiter.config.input_wait_s = 0.02
     assert waiter._await_payload(40523) is False
-
-
-def _fallback_tick(state_ms: int, payload_ms: int, tick_end_ms: int | None) -> int:
-    loop = SimpleNamespace(inputs=_Inputs(payload_ms, seq=1, tick_end_ms=tick_end_ms, phase=zenoh_link.PHASE_FLYING))
-    return FlightLoop._no_later_than_sent(loop, state_ms, loop.inputs.payload)
-
-
-def test_a_fallback_cycle_names_no_tick_the_plant_has_not_sent():
-    # vehicles mapped 4 ms ahead and rounded onto the next tick (43325); the plant has sent all of 43320
-    assert _fallback_tick(43325, 43320, 43320) == 43320
-    # a tick end not read yet for the newest payload sample: that sample's tick is sent
-    assert _fallback_tick(43325, 43320, 43315) == 43320
-    # the vehicles' tick within what was sent (a lost payload sample): unchanged
-    assert _fallback_tick(43320, 43315, 43320) == 43320
-    # no tick ends (real time): unchanged
-    assert _fallback_tick(43325, 43320, None) == 43325
