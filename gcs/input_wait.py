@@ -68,10 +68,10 @@ class InputWaiting:
             else:
                 os.sched_yield()
 
-    def _tick_sent(self, lockstep_flying: bool) -> int | None:
-        """In a lockstep flight, the newest tick (ms) the plant has sent all of (its tick-end sample),
-        else None. Read before the poll whose inputs it vouches for: they were sent before it."""
-        return self.inputs.read_tick_end() if lockstep_flying else None
+    def _tick_sent(self, wanted: bool) -> int | None:
+        """If ``wanted`` (lockstep), the newest tick (ms) the plant has sent all of (its tick-end
+        sample), else None. Read before the poll whose inputs it vouches for: they were sent before it."""
+        return self.inputs.read_tick_end() if wanted else None
 
     def _complete_tick(self, payload):
         """Give the rest of this tick (links, attitudes) up to ``input_wait_s`` to arrive.
@@ -119,7 +119,10 @@ class InputWaiting:
         """Wait for the payload sample of ``tick_ms``; True if a new one came.
 
         Up to ``input_wait_s`` while samples have been arriving, but only ``GAP_INPUT_WAIT_S``
-        once a gap has begun (the last cycle went without one): nothing is coming then.
+        once a gap has begun (the last cycle went without one): nothing is coming then. Not in a
+        lockstep flight: there the plant's tick end says at once whether the sample is coming, and a
+        wait of 2 ms on the wall clock ended before a sample that a loaded machine delivered later,
+        so that two runs parted (docs/faults.md, "Lockstep with impairment").
 
         A new sample up to a period before ``tick_ms`` counts as that tick's: ``tick_ms`` is a
         vehicle's time as mapped by TIMESYNC, and a firmware can map a few ms ahead of its true
@@ -139,16 +142,17 @@ class InputWaiting:
         # tick's payload sample), it was no gap, and this tick's sample is worth the full wait.
         # (The last cycle's time is a vehicle's, as mapped: a period of slack, as for earliest_ms below.)
         period_ms = int(round(self.period * 1000))
-        newest_ms = int(round(self.inputs.latest()[0].header.sim_time * 1000))
-        in_gap = self.in_gap and newest_ms < self.last_cycle_ms - CLOCK_TOLERANCE_MS - period_ms
+        newest = self.inputs.latest()[0].header
+        lockstep = self.config.lockstep
+        lockstep_flying = lockstep and newest.phase == zenoh_link.PHASE_FLYING
+        in_gap = (self.in_gap and not lockstep_flying
+                  and int(round(newest.sim_time * 1000)) < self.last_cycle_ms - CLOCK_TOLERANCE_MS - period_ms)
         limit = min(self.config.input_wait_s, GAP_INPUT_WAIT_S) if in_gap else self.config.input_wait_s
         earliest_ms = tick_ms - CLOCK_TOLERANCE_MS - period_ms
         start = time.monotonic_ns()
         deadline = start + limit * 1e9
-        lockstep = self.config.lockstep
-        lockstep_flying = lockstep and self.inputs.latest()[0].header.phase == zenoh_link.PHASE_FLYING
         while True:
-            sent_ms = self.inputs.read_tick_end() if lockstep else None
+            sent_ms = self._tick_sent(lockstep)
             self._poll()  # read before the clock, as in _complete_tick
             payload = self.inputs.latest()[0]
             sample_ms = int(round(payload.header.sim_time * 1000))

@@ -229,7 +229,7 @@ def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path
     says when it has sent all of a tick (protocol.zenoh_link, "tick end"), so a lost sample or attitude
     is known lost at once instead of after a wait on the wall clock, which the plant's own lockstep
     timeout raced (90 lockstep timeouts of 0.5 s in 3 s of flight, and runs that parted, before it).
-    Over a delayed link they do not repeat bit for bit: docs/faults.md, "Lockstep and impairment"."""
+    Over a delayed link they do not repeat bit for bit: docs/faults.md, "Lockstep with impairment"."""
     runs = [_fly(tmp_path, f"run{k}", 2.0, "loss=10%,zenoh.loss=5%") for k in range(2)]
     (first, a), (second, b) = runs
     assert first["outcome"] == second["outcome"] == "landed"

@@ -100,3 +100,47 @@ def test_without_tick_ends_a_sample_too_old_for_the_vehicles_tick_is_waited_past
                      lockstep=False)
     waiter.config.input_wait_s = 0.02
     assert waiter._await_payload(40523) is False
+
+
+class _LateInputs(_Inputs):
+    """As _Inputs; ``arrive_after_s`` after it is made, tick ``late_ms``'s sample and tick end come."""
+
+    def __init__(self, payload_ms, seq, tick_end_ms, phase, late_ms: int, arrive_after_s: float):
+        super().__init__(payload_ms, seq, tick_end_ms, phase)
+        late_seq = seq + (late_ms - payload_ms) // 5  # a sample a tick
+        self.late = _Inputs(late_ms, late_seq, late_ms, phase)
+        self.due = time.monotonic() + arrive_after_s
+
+    def poll(self) -> bool:
+        if self.late is None or time.monotonic() < self.due:
+            return False
+        self.payload, self.tick_end_ms, self.late = self.late.payload, self.late.tick_end_ms, None
+        return True
+
+
+def _in_a_gap(waiters, lockstep: bool, arrive_after_s: float):
+    """Ticks 5405 and 5410 were flown without a payload sample (lost: the plant's tick end said so);
+    the vehicles name 5415, whose sample comes ``arrive_after_s`` into the wait."""
+    phase = zenoh_link.PHASE_FLYING
+    inputs = _LateInputs(5400, seq=1080, tick_end_ms=5410 if lockstep else None, phase=phase, late_ms=5415,
+                         arrive_after_s=arrive_after_s)
+    waiter = waiters(inputs, 5410, 1080, lockstep=lockstep)
+    waiter.in_gap = True
+    return waiter
+
+
+def test_in_a_lockstep_gap_a_sample_the_loaded_machine_delivers_late_is_still_taken(waiters):
+    """After two lost samples the wait for the next gave up after 2 ms of wall clock (GAP_INPUT_WAIT_S);
+    beside two busy loops the sample came later in some runs, and two runs of a lossy lockstep flight
+    parted at t = 0.885 s (3 of 5 pairs, 2026-12-24). In lockstep the tick end decides, not the clock."""
+    waiter = _in_a_gap(waiters, lockstep=True, arrive_after_s=0.02)
+    assert waiter._await_payload(5415) is True
+    assert waiter.inputs.payload.header.sim_time == pytest.approx(5.415)
+
+
+def test_in_a_real_time_gap_the_wait_for_a_sample_is_short(waiters):
+    """In real time nothing says whether a sample is coming: once a gap has begun, 2 ms only."""
+    waiter = _in_a_gap(waiters, lockstep=False, arrive_after_s=0.02)
+    started = time.monotonic()
+    assert waiter._await_payload(5415) is False
+    assert time.monotonic() - started < 0.015
