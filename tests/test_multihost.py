@@ -65,16 +65,22 @@ class Processes:
             stop_plant(proc, timeout_s=15)
 
 
-def _wait_for_line(proc, log: Path, text: str, timeout_s: float) -> float:
-    """Until ``text`` is in ``log``; the monotonic time it was seen. Fails with the log if the process exits first."""
+def _wait_for_log(proc, log: Path, seen, what: str, timeout_s: float):
+    """Until ``seen(text of log)`` returns something other than None; that. Fails with the log, naming
+    ``what`` was awaited, if the process exits first or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
-    while text not in log.read_text(errors="replace"):
+    while (found := seen(log.read_text(errors="replace"))) is None:
         if proc.poll() is not None:
-            raise AssertionError(f"exited with {proc.returncode} before {text!r}:\n{log.read_text()}")
+            raise AssertionError(f"exited with {proc.returncode} before {what}:\n{log.read_text()}")
         if time.monotonic() > deadline:
-            raise AssertionError(f"no {text!r} within {timeout_s:g} s:\n{log.read_text()}")
-        time.sleep(0.02)
-    return time.monotonic()
+            raise AssertionError(f"no {what} within {timeout_s:g} s:\n{log.read_text()}")
+        time.sleep(0.01)
+    return found
+
+
+def _wait_for_line(proc, log: Path, text: str, timeout_s: float) -> float:
+    """Until ``text`` is in ``log``; the monotonic time it was seen."""
+    return _wait_for_log(proc, log, lambda t: time.monotonic() if text in t else None, repr(text), timeout_s)
 
 
 def _router(procs, host, name="router"):
@@ -145,22 +151,16 @@ def test_figure_eight_across_three_hosts_in_lockstep_and_a_second_gcs_is_refused
 # lockstep (the plant holds its clock meanwhile), 1.27-1.77 s in real time (docs/deployment.md).
 RESTART_AT_S = 3.0
 RESTART_FLIGHT_S = 10.0
-PROGRESS_TIME = re.compile(rb"t = +(-?[0-9.]+) s")
+PROGRESS_TIME = re.compile(r"t = +(-?[0-9.]+) s")
 
 
 def _wait_for_flight_time(proc, log: Path, flight_s: float, timeout_s: float) -> float:
     """Until the ground controller's progress line (one a second of flight time: gcs.loop) says
-    ``flight_s`` or later; its flight time then. Fails with the log if the process exits first."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        times = [float(t) for t in PROGRESS_TIME.findall(log.read_bytes())]
-        if times and times[-1] >= flight_s:
-            return times[-1]
-        if proc.poll() is not None:
-            raise AssertionError(f"exited with {proc.returncode} before flight time {flight_s:g} s:\n{log.read_text()}")
-        if time.monotonic() > deadline:
-            raise AssertionError(f"flight time {flight_s:g} s not reached within {timeout_s:g} s:\n{log.read_text()}")
-        time.sleep(0.01)
+    ``flight_s`` or later; its flight time then."""
+    def reached(text):
+        times = [float(t) for t in PROGRESS_TIME.findall(text)]
+        return times[-1] if times and times[-1] >= flight_s else None
+    return _wait_for_log(proc, log, reached, f"flight time {flight_s:g} s", timeout_s)
 
 
 def _fly_through_a_router_restart(net, tmp_path, *mode) -> tuple[dict, dict, list, list, FlightLog, str]:
