@@ -84,9 +84,14 @@ class Lockstep:
             candidates = ([i for i, v in enumerate(self.vehicles) if v.armed and not self._disarm_asked[i]] if flying
                           else list(range(len(self.vehicles))))
             answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
-            # Vehicles the ground controller answered last tick are expected now; one it has stopped
-            # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
-            expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
+            if flying and tick == self._flying_draws_from_ms:
+                # The flight's first tick: every vehicle is expected, as whether its answer to the tick
+                # before (the release, answered on the wall clock) is in yet is the processes' race.
+                expected = candidates
+            else:
+                # Vehicles the ground controller answered last tick are expected now; one it has stopped
+                # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
+                expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
             if all(i in answered for i in expected):
                 return
             now = time.monotonic()
