@@ -12,10 +12,12 @@ from gcs.metrics import tracking_errors
 from gcs.metrics import FlightLog
 from protocol.impairment import ImpairedLink, ImpairmentSpecError, parse
 from protocol.system import load_system
+from sitl_plant.clock import BootClock
 
 from .sitl_helpers import tlog_stamps
 
 SYSTEM = load_system("lee2014")
+SYSTEM_PERIOD_S = 0.005  # the control period and the plant's telemetry tick (200 Hz)
 START = (0.0, 4.2, -0.5)  # the figure-eight's own start, at rest (the paper's start is 1.27 m away)
 
 
@@ -185,8 +187,18 @@ def test_zenoh_loss_then_one_vehicle_blackout_each_flagged_and_recovered(tmp_pat
     last_sent, sent_again = _widest_gap(setpoints[2])
     assert 1190 <= last_sent - last_heard <= 1200, (last_heard, last_sent)  # withheld once 1.2 s old
     assert 0 <= sent_again - heard_again <= 5, (heard_again, sent_again)  # back with the fresh data
-    for vid in (1, 3):  # on clocks of their own (offsets of minutes): no gap at all, blackouts or not
-        assert np.diff(np.unique(setpoints[vid])).max() < 10, vid  # ticks 5 ms apart (6 with drift)
+    # Vehicles 1 and 3, on clocks of their own (offsets of minutes): no gap at all in flight, blackouts
+    # or not. From the flight's first tick on, where the ground controller maps their clocks exactly:
+    # on the stand it maps them to a few ms only, and a suite run beside two busy loops stamped the
+    # stand's last answers 5 ms behind, so its first flight setpoint followed them by 10 ms (no tick missed).
+    plant = json.loads((tmp_path / "faults" / "plant_stats.json").read_text())
+    first_tick_s = plant["flight_started_s"] + SYSTEM_PERIOD_S
+    for vid in (1, 3):
+        clock = BootClock(plant["vehicles"][vid - 1]["clock_offset_s"], plant["vehicles"][vid - 1]["clock_drift"])
+        in_flight = np.unique(setpoints[vid])
+        in_flight = in_flight[in_flight >= clock.boot_ms(first_tick_s) - 1]
+        assert len(in_flight) > 3000, (vid, len(in_flight))
+        assert np.diff(in_flight).max() < 10, vid  # ticks 5 ms apart (6 with drift)
 
 
 def _widest_gap(stamps) -> tuple[int, int]:
