@@ -132,7 +132,7 @@ def _in_a_gap(waiters, lockstep: bool, arrive_after_s: float):
 def test_in_a_lockstep_gap_a_sample_the_loaded_machine_delivers_late_is_still_taken(waiters):
     """After two lost samples the wait for the next gave up after 2 ms of wall clock (GAP_INPUT_WAIT_S);
     beside two busy loops the sample came later in some runs, and two runs of a lossy lockstep flight
-    parted at t = 0.885 s (3 of 5 pairs, 2026-12-24). In lockstep the tick end decides, not the clock."""
+    parted at t = 0.885 s (4 of 6 pairs, 2026-12-24). In lockstep the tick end decides, not the clock."""
     waiter = _in_a_gap(waiters, lockstep=True, arrive_after_s=0.02)
     assert waiter._await_payload(5415) is True
     assert waiter.inputs.payload.header.sim_time == pytest.approx(5.415)

@@ -281,8 +281,9 @@ def test_zenoh_samples_malformed_or_from_a_second_publisher_are_counted_and_drop
                     put(other, kw.pop("seq", 0), **kw)
                     _until(lambda: (inputs.poll(), counted() == before + 2)[-1])
             put(plant, 56)
-            _until(lambda: (inputs.poll(), inputs.payload.header.seq == 56)[-1])
-            assert inputs.payload.header.seq == 56 and inputs.links.header.seq == 56
+            # Until both of its samples are in: a CI run waited for the payload sample alone and read
+            # the links sample of 55, the one of 56 not yet delivered (2026-12-24).
+            _until(lambda: (inputs.poll(), inputs.payload.header.seq == 56 and inputs.links.header.seq == 56)[-1])
             assert inputs.bad_samples == 2 * 2 * 50  # garbage and wrong version, on both keys
             assert inputs.foreign_samples == 2 * 2 * 50
             assert set(inputs.foreign_publishers) == {str(other.zid()), "unstamped"}
