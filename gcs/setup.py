@@ -11,7 +11,8 @@ The sequence, for every vehicle, each step confirmed before the next:
 4. for an autopilot that needs it (PX4), a setpoint stream at the control rate (level at the
    vehicle's heading, zero thrust) from :data:`PRESTREAM_S` before the mode change until the
    flight's first setpoints;
-5. the flying mode (GUIDED_NOGPS / OFFBOARD), confirmed by the HEARTBEAT (all vehicles at once);
+5. the flying mode (GUIDED_NOGPS / OFFBOARD), confirmed by the HEARTBEAT, asked for out of turn
+   (MAV_CMD_REQUEST_MESSAGE) rather than waited for up to a second (all vehicles at once);
 6. arming, all vehicles at once. A refusal (pre-arm checks still failing) disarms the ones that
    armed and tries again after :data:`ARM_RETRY_S`, up to ``arm_timeout_s``; then it is an error
    naming the vehicle and what it said.

@@ -571,6 +571,14 @@ class VehicleLinks:
         said = self.vehicles[system_id].statustext
         return f"{RESULT_NAMES.get(result, result)}" + (f" ({said[-1]})" if said else "")
 
+    def request_message(self, system_id: int, message_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE, sent once and not waited for: the vehicle sends that message out of
+        turn (ArduPilot ``GCS_MAVLINK::handle_command_request_message``, PX4
+        ``MavlinkReceiver::handle_request_message_command``). Its ACK is kept like any other; lost, the
+        message comes with its stream."""
+        if self.vehicles[system_id].address is not None:
+            self._send(system_id, command_long(system_id, mavlink.MAV_CMD_REQUEST_MESSAGE, message_id))
+
     def ask_streams(self, system_id: int, rates_hz: dict[int, float]) -> None:
         """SET_MESSAGE_INTERVAL for each message, sent once and not waited for: ArduPilot sends no
         ATTITUDE_QUATERNION until asked (its SRn_ rates are 0 on a new link), so the wait for the

@@ -439,6 +439,10 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
                                                         16800, -1, -1, 0, 0, 0, 0, 0, 0))
 
     def _due(self, i, message_id) -> bool:
+        requested = self.vehicles[i].requested
+        if message_id in requested:  # asked for once (MAV_CMD_REQUEST_MESSAGE): now, and the stream keeps its time
+            requested.discard(message_id)
+            return True
         interval = self.vehicles[i].intervals_us.get(message_id, -1)
         if interval < 0:
             return False

@@ -220,6 +220,20 @@ def test_streams_and_their_intervals():
     assert _command(flight, INTERVAL, att, 5000, 1)[0] == mavlink.MAV_RESULT_DENIED
 
 
+def test_a_requested_message_is_queued_once_and_its_stream_keeps_its_interval():
+    """GCS_MAVLINK::handle_command_request_message: an id with a message is sent once (send_message) and
+    ACCEPTED, its stream untouched; an id with none (mavlink_id_to_ap_message_id gives MSG_LAST) FAILED."""
+    flight = _flight()
+    heartbeat, ekf = mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+    assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, heartbeat)[0] == mavlink.MAV_RESULT_ACCEPTED
+    assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, ekf)[0] == mavlink.MAV_RESULT_ACCEPTED
+    assert flight.autopilot.requested == {heartbeat, ekf}
+    assert flight.autopilot.intervals_us == {heartbeat: 1_000_000}  # no stream started or moved
+    for no_message in (9999, float("nan"), 0.5):
+        assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, no_message)[0] == mavlink.MAV_RESULT_FAILED
+    assert flight.autopilot.requested == {heartbeat, ekf}
+
+
 def test_timesync_is_answered_with_the_vehicle_clock():
     """GCS_MAVLINK::handle_timesync: tc1 = our time in ns, ts1 echoed."""
     flight = _flight()

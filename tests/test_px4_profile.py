@@ -177,6 +177,19 @@ def test_heartbeat_fields():
     assert (hb.base_mode, hb.system_status, hb.custom_mode) == (145, mavlink.MAV_STATE_ACTIVE, OFFBOARD)
 
 
+def test_a_requested_message_is_sent_once_by_its_stream_and_unknown_ids_are_denied():
+    """MavlinkReceiver::handle_request_message_command: the message's stream sends it once (ACCEPTED) and
+    keeps its rate; an id with no stream DENIED."""
+    flight = _flight()
+    intervals = dict(flight.autopilot.intervals_us)
+    heartbeat = mavlink.MAVLINK_MSG_ID_HEARTBEAT
+    assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, heartbeat)[0] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert flight.autopilot.requested == {heartbeat} and flight.autopilot.intervals_us == intervals
+    for no_stream in (9999, float("nan")):
+        assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, no_stream)[0] == [mavlink.MAV_RESULT_DENIED]
+    assert flight.autopilot.requested == {heartbeat}
+
+
 def test_default_streams_are_the_normal_link_s():
     """mavlink_main.cpp MAVLINK_MODE_NORMAL: ATTITUDE_QUATERNION 10 Hz, LOCAL_POSITION_NED 1 Hz."""
     intervals = _flight().autopilot.intervals_us

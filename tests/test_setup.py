@@ -46,9 +46,7 @@ class FakeVehicle(threading.Thread):
         while not self.stop_event.is_set():
             if time.monotonic() >= next_hb:
                 next_hb = time.monotonic() + 0.2
-                base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-                self.endpoint.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base,
-                                                                     self.mode, 4, 3), self.gcs)
+                self._heartbeat()
                 if self.ekf_reports:
                     # EKF3 in constant-position mode until GPS is fused (behaviour "ekf_position_after_s")
                     fused = time.monotonic() - self.started_s >= self.behaviour.get("ekf_position_after_s", 0.0)
@@ -58,6 +56,11 @@ class FakeVehicle(threading.Thread):
             for rx in self.endpoint.receive():
                 self._handle(rx.message)
             time.sleep(0.001)
+
+    def _heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        self.endpoint.send(mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, self.autopilot, base,
+                                                             self.mode, 4, 3), self.gcs)
 
     def _reply(self, msg):
         self.endpoint.send(msg, self.gcs)
@@ -116,7 +119,14 @@ class FakeVehicle(threading.Thread):
 
     def _command(self, msg, px4):
         c = msg.command
-        if c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+        if c == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            self.log.append(f"request {int(msg.param1)}")
+            if self.behaviour.get("requests_unsupported"):  # a firmware older than the command
+                return self._ack(c, mavlink.MAV_RESULT_UNSUPPORTED)
+            self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
+            if int(msg.param1) == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+                self._heartbeat()
+        elif c == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             self.ekf_reports |= int(msg.param1) == mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
             self._ack(c, mavlink.MAV_RESULT_ACCEPTED)
             self._reply(mavlink.MAVLink_attitude_quaternion_message(1, 1, 0, 0, 0, 0, 0, 0))
@@ -230,14 +240,32 @@ def test_mode_refused_names_the_vehicle_and_nobody_arms(fleet):
 
 def test_a_mode_accepted_but_never_shown_in_the_heartbeat_is_an_error_and_nobody_arms(fleet):
     """gcs.autopilots.base.confirm_modes gives up after MODE_CONFIRM_HEARTBEATS HEARTBEATs without the
-    mode (counted, not timed: the fake vehicle sends five a second, so that is under a second)."""
+    mode, besides those it asked for out of turn (counted, not timed: the fake vehicle sends five a
+    second and answers a request at once, so that is under a second)."""
     links, (v1, v2) = fleet([(1, AP, {}), (2, AP, {"accept_mode_only": True})])
     start = time.monotonic()
-    with pytest.raises(VehicleError, match=r"vehicle 2 accepted GUIDED_NOGPS but its next 3 HEARTBEATs did not show it "
+    with pytest.raises(VehicleError, match=r"vehicle 2 accepted GUIDED_NOGPS but its next \d+ HEARTBEATs did not show it "
                                            r"\(custom_mode 0x0\)"):
         set_up(links, ["ardupilot", "ardupilot"], 50.0, arm_timeout_s=5)
     assert time.monotonic() - start < 5.0  # three HEARTBEATs at 5 Hz, not a wall-clock wait
     assert not v1.armed and not v2.armed and "arm" not in v1.log + v2.log
+    assert v2.log.count(f"request {mavlink.MAVLINK_MSG_ID_HEARTBEAT}") == autopilots.base.MODE_HEARTBEAT_REQUESTS
+
+
+def test_the_mode_is_confirmed_by_a_heartbeat_asked_for_at_once(fleet):
+    """After a mode's ACCEPTED, confirm_modes asks for a HEARTBEAT out of turn (MAV_CMD_REQUEST_MESSAGE, which
+    ArduPilot's GCS_MAVLINK::handle_command_request_message and PX4's
+    MavlinkReceiver::handle_request_message_command answer), instead of waiting up to a second for the
+    next; a vehicle that does not know the command is confirmed by its own HEARTBEATs."""
+    links, (v1, v2, v3) = fleet([(1, AP, {}), (2, AP, {"requests_unsupported": True}), (3, PX, {})])
+    set_up(links, ["ardupilot", "ardupilot", "px4"], 50.0, arm_timeout_s=5)
+    heartbeat = f"request {mavlink.MAVLINK_MSG_ID_HEARTBEAT}"
+    for v in (v1, v2, v3):
+        assert v.armed and v.log.index("mode") < v.log.index(heartbeat) < v.log.index("arm"), v.log
+    # Asked once where the answer showed the mode; PX4's second ACK may come before that answer and be
+    # asked after too; vehicle 2's requests are UNSUPPORTED, and its own HEARTBEATs confirm it.
+    assert v1.log.count(heartbeat) == 1 and v3.log.count(heartbeat) in (1, 2), (v1.log, v3.log)
+    assert 1 <= v2.log.count(heartbeat) <= autopilots.base.MODE_HEARTBEAT_REQUESTS
 
 
 def test_arming_refused_for_a_while_is_retried_all_or_none(fleet):

@@ -158,6 +158,30 @@ def test_setpoints_ignored_unless_armed_and_in_guided_nogps(tmp_path):
     assert stats["flight_started_s"] is None  # vehicles 2 and 3 never joined: still on the stand
 
 
+def test_a_requested_message_goes_out_once_at_the_next_tick(tmp_path):
+    """MAV_CMD_REQUEST_MESSAGE through the plant (ArduPilot's GCS_MAVLINK::handle_command_request_message,
+    which the ideal vehicle answers as): EKF_STATUS_REPORT, which it sends only when asked, comes once and
+    no more; a HEARTBEAT asked for just after one of its own comes at once, on the vehicle's clock well
+    before the next second's (timed by the vehicle's own ATTITUDE_QUATERNION stamps, not the wall clock)."""
+    with running_plant(tmp_path) as plant:
+        links = connect(plant)
+        v = links.vehicles[1]
+        request = mavlink.MAV_CMD_REQUEST_MESSAGE
+        assert links.command(1, request, mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT) == mavlink.MAV_RESULT_ACCEPTED
+        pump_until(links, lambda: v.ekf_flags is not None)
+        v.ekf_flags = None
+        seen = v.heartbeats
+        pump_until(links, lambda: v.heartbeats >= seen + 2)  # two of its own HEARTBEATs: a second and more
+        assert v.ekf_flags is None  # once, not a stream
+        asked_at_ms, seen = v.attitude_boot_ms, v.heartbeats  # just after a HEARTBEAT of its own
+        # (counted from before the request: its answer may come in with the ACK)
+        assert links.command(1, request, mavlink.MAVLINK_MSG_ID_HEARTBEAT) == mavlink.MAV_RESULT_ACCEPTED
+        pump_until(links, lambda: v.heartbeats > seen)
+        # at the next 5 ms tick (a stall of this machine may queue some ticks behind it), not a second later
+        assert v.attitude_boot_ms - asked_at_ms < 500, (asked_at_ms, v.attitude_boot_ms)
+        assert links.command(1, request, 9999) == mavlink.MAV_RESULT_FAILED
+
+
 def test_malformed_setpoints_and_datagrams_are_counted_and_dropped(tmp_path):
     with running_plant(tmp_path) as plant:
         links = connect(plant)

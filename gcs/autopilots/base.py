@@ -15,6 +15,10 @@ from ..vehicles import VehicleError, VehicleLinks, VehicleTelemetry
 # space them out. A vehicle that falls silent is given up on after MODE_CONFIRM_SILENCE_S.
 MODE_CONFIRM_HEARTBEATS = 3
 MODE_CONFIRM_SILENCE_S = 10.0
+# HEARTBEATs asked for out of turn (MAV_CMD_REQUEST_MESSAGE) per mode change, one after the ACK and
+# again after each that still showed the old mode: real PX4's commander shows a new mode a moment
+# after its ACK (in SITL, 2 of 3 vehicles' HEARTBEATs asked for at their ACKs showed the old one).
+MODE_HEARTBEAT_REQUESTS = 3
 
 
 @dataclass
@@ -96,15 +100,21 @@ class ModeChange:
     result: int
     ack_ns: int
     heartbeats_at_ack: int  # the vehicle's HEARTBEAT count when its ACK was in
+    heartbeat_asked_ns: int = 0  # the ACK after which a HEARTBEAT was last asked for
+    heartbeats_asked: int = 0  # out of turn: each may still show the old mode, so each adds one to the count
+    heartbeats_when_asked: int = 0  # the vehicle's HEARTBEAT count then
 
 
 def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
     """Until every vehicle's HEARTBEAT shows the mode it accepted; VehicleError if one refused, or its
     next MODE_CONFIRM_HEARTBEATS HEARTBEATs do not show it, or it sends none for MODE_CONFIRM_SILENCE_S.
     PX4 acknowledges a mode command twice (its MAVLink receiver ACCEPTED at once, then the commander's
-    own result, ``Commander::handle_command``), so an ACCEPTED alone is not the mode. All vehicles wait
-    together: a HEARTBEAT comes once a second, and one vehicle after another would take a second each
-    (a 12-vehicle set-up 12 s)."""
+    own result, ``Commander::handle_command``), so an ACCEPTED alone is not the mode. A HEARTBEAT comes
+    once a second, so one is asked for out of turn (MAV_CMD_REQUEST_MESSAGE, which both autopilots
+    answer) after each ACCEPTED and after each HEARTBEAT that did not show the mode yet, up to
+    MODE_HEARTBEAT_REQUESTS times: that saves up to the second; if a request or its answer is lost,
+    the periodic HEARTBEAT still comes. All vehicles wait together: one after another, a 12-vehicle
+    set-up would take up to 12 s."""
     waiting = list(changes)
     started_ns = time.monotonic_ns()
     while True:
@@ -121,8 +131,13 @@ def confirm_modes(links: VehicleLinks, changes: list[ModeChange]) -> None:
         now_ns = time.monotonic_ns()
         for c in waiting:
             vehicle = links.vehicles[c.vid]
-            if vehicle.heartbeats - c.heartbeats_at_ack >= MODE_CONFIRM_HEARTBEATS:
-                raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its next {MODE_CONFIRM_HEARTBEATS} "
+            shown_old_mode = vehicle.heartbeats > c.heartbeats_when_asked
+            if c.heartbeats_asked < MODE_HEARTBEAT_REQUESTS and (c.heartbeat_asked_ns != c.ack_ns or shown_old_mode):
+                links.request_message(c.vid, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+                c.heartbeat_asked_ns, c.heartbeats_when_asked = c.ack_ns, vehicle.heartbeats
+                c.heartbeats_asked += 1
+            if vehicle.heartbeats - c.heartbeats_at_ack >= MODE_CONFIRM_HEARTBEATS + c.heartbeats_asked:
+                raise VehicleError(f"vehicle {c.vid} accepted {c.what} but its next {vehicle.heartbeats - c.heartbeats_at_ack} "
                                    f"HEARTBEATs did not show it (custom_mode {vehicle.custom_mode:#x})")
             if now_ns - max(vehicle.last_heartbeat_ns, started_ns) > MODE_CONFIRM_SILENCE_S * 1e9:
                 raise VehicleError(f"vehicle {c.vid} accepted {c.what} but sent no HEARTBEAT for "

@@ -30,6 +30,8 @@ the handlers name the firmware function they follow. The inner loop is
 * Streams: only HEARTBEAT (1 Hz) unless asked (Copter's SRn_* rates default to 0,
   ``GCS_MAVLink_Parameters.cpp``); SET_MESSAGE_INTERVAL in whole ms, DENIED faster than
   the loop rate allows (``GCS_MAVLINK::set_message_interval``, ``cap_message_interval``).
+  MAV_CMD_REQUEST_MESSAGE sends the message once at the next send, ACCEPTED; FAILED for an id
+  with no message (``GCS_MAVLINK::handle_command_request_message``).
 * HEARTBEAT (``GCS_MAVLINK_Copter::base_mode``): QUADROTOR, ARDUPILOTMEGA, base_mode
   STABILIZE|MANUAL_INPUT|CUSTOM (|GUIDED on the ground) (|ARMED), system_status STANDBY
   while landed, ACTIVE flying.
@@ -333,6 +335,8 @@ class ArduCopter(Autopilot):
             return self._set_mode(int(msg.param2), now_s)
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_message_interval(msg), None
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            return (mavlink.MAV_RESULT_ACCEPTED if self.request_message(msg.param1) else mavlink.MAV_RESULT_FAILED), None
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return mavlink.MAV_RESULT_ACCEPTED, None
         return mavlink.MAV_RESULT_UNSUPPORTED, None

@@ -70,6 +70,7 @@ class Autopilot:
         self.setpoint: Setpoint | None = None
         self.default_intervals_us = self.default_intervals(telemetry_rate_hz)
         self.intervals_us = dict(self.default_intervals_us)
+        self.requested: set[int] = set()  # message ids asked for once (MAV_CMD_REQUEST_MESSAGE), sent at the next tick
 
     # -- what the plant reads ----------------------------------------------------------
 
@@ -130,6 +131,19 @@ class Autopilot:
         (ArduPilot ``GCS_MAVLINK::handle_timesync``, PX4 ``MavlinkTimesync::handle_message``)."""
         if msg.tc1 == 0:
             reply(mavlink.MAVLink_timesync_message(self.clock.boot_us(now_s) * 1000, msg.ts1))
+
+    def request_message(self, message_id: float) -> bool:
+        """MAV_CMD_REQUEST_MESSAGE (``param1`` the message id): one of the plant's messages (``STREAMED``)
+        goes out once at the next telemetry tick, whatever its stream's interval, and the stream keeps its
+        schedule; False for an id this emulator has no message for. ArduPilot queues it for its next send
+        (``GCS_MAVLINK::handle_command_request_message``, GCS_Common.cpp: ``send_message(id)``, FAILED for
+        an id with no ``ap_message``); PX4 has the message's stream send it
+        (``MavlinkReceiver::handle_request_message_command``, mavlink_receiver.cpp: DENIED with no stream).
+        The real firmwares know many more messages than these seven."""
+        if not math.isfinite(message_id) or message_id != int(message_id) or int(message_id) not in STREAMED:
+            return False
+        self.requested.add(int(message_id))
+        return True
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1

@@ -191,6 +191,8 @@ class IdealAutopilot(Autopilot):
             self.intervals_us[message_id] = (-1 if interval < 0 else int(interval) if interval > 0
                                              else self.default_intervals_us[message_id])
             return mavlink.MAV_RESULT_ACCEPTED
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:  # as ArduPilot answers it (its HEARTBEAT is ArduPilot's)
+            return mavlink.MAV_RESULT_ACCEPTED if self.request_message(msg.param1) else mavlink.MAV_RESULT_FAILED
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return mavlink.MAV_RESULT_ACCEPTED
         return mavlink.MAV_RESULT_UNSUPPORTED

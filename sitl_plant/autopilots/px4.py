@@ -41,6 +41,8 @@ the firmware function they follow. The inner loop is :mod:`.px4_kernel`. In shor
 * STATUSTEXT only reaches a link that heard a ground station's HEARTBEAT in the last 2.5 s.
 * Streams (the normal-mode GCS link, ``mavlink_main.cpp``): HEARTBEAT and SYS_STATUS 1 Hz,
   ATTITUDE_QUATERNION 10 Hz, LOCAL_POSITION_NED 1 Hz, ATTITUDE_TARGET 2 Hz.
+  MAV_CMD_REQUEST_MESSAGE has the message's stream send it once, ACCEPTED; DENIED for an id with
+  no stream (``MavlinkReceiver::handle_request_message_command``).
 
 Unlike the real firmware, a non-finite quaternion, rate or thrust is refused here (PX4 does not
 check them) so that it cannot reach the simulation's integrator.
@@ -422,6 +424,9 @@ class PX4Vehicle(Autopilot):
             reply(self._ack(cmd, result, msg))
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             reply(self._ack(cmd, self._set_message_interval(msg), msg))
+        elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if self.request_message(msg.param1)
+                            else mavlink.MAV_RESULT_DENIED, msg))
         elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, msg))
         else:
