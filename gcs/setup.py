@@ -131,7 +131,7 @@ def wait_for_estimates(links: VehicleLinks, ids, found: dict[int, Autopilot], ti
             raise VehicleError("; ".join(f"vehicle {vid}: {why}" for vid, why in waiting.items() if why) +
                                f" after {timeout_s:g} s (GPS, or motion capture as external navigation, not fused?"
                                " --estimate-wait 0 flies without); no vehicle is armed")
-        _serve(links, 0.1)
+        _serve(links, 0.01)  # looked at often: the report comes at the rate asked for (step 2)
         waiting = {vid: found[vid].estimate_ready(links.vehicles[vid]) for vid in ids}
     if time.monotonic() - started > 0.5:
         log.info("the vehicles' estimators are ready after %.1f s", time.monotonic() - started)
