@@ -222,16 +222,20 @@ def test_streams_and_their_intervals():
 
 def test_a_requested_message_is_queued_once_and_its_stream_keeps_its_interval():
     """GCS_MAVLINK::handle_command_request_message: an id with a message is sent once (send_message) and
-    ACCEPTED, its stream untouched; an id with none (mavlink_id_to_ap_message_id gives MSG_LAST) FAILED."""
+    ACCEPTED, its stream untouched; an id with none (mavlink_id_to_ap_message_id gives MSG_LAST) FAILED.
+    param1 is cast as C casts it, (uint32_t): 0.9 is HEARTBEAT's 0."""
     flight = _flight()
     heartbeat, ekf = mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
     assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, heartbeat)[0] == mavlink.MAV_RESULT_ACCEPTED
     assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, ekf)[0] == mavlink.MAV_RESULT_ACCEPTED
     assert flight.autopilot.requested == {heartbeat, ekf}
     assert flight.autopilot.intervals_us == {heartbeat: 1_000_000}  # no stream started or moved
-    for no_message in (9999, float("nan"), 0.5):
+    for no_message in (9999, float("nan"), -1.0):
         assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, no_message)[0] == mavlink.MAV_RESULT_FAILED
     assert flight.autopilot.requested == {heartbeat, ekf}
+    flight.autopilot.requested.clear()
+    assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, 0.9)[0] == mavlink.MAV_RESULT_ACCEPTED
+    assert flight.autopilot.requested == {heartbeat}
 
 
 def test_timesync_is_answered_with_the_vehicle_clock():

@@ -179,7 +179,8 @@ def test_heartbeat_fields():
 
 def test_a_requested_message_is_sent_once_by_its_stream_and_unknown_ids_are_denied():
     """MavlinkReceiver::handle_request_message_command: the message's stream sends it once (ACCEPTED) and
-    keeps its rate; an id with no stream DENIED."""
+    keeps its rate; an id with no stream DENIED. param1 is read as (uint16_t)roundf(param1): 0.4 is
+    HEARTBEAT's 0, 0.5 SYS_STATUS's 1."""
     flight = _flight()
     intervals = dict(flight.autopilot.intervals_us)
     heartbeat = mavlink.MAVLINK_MSG_ID_HEARTBEAT
@@ -188,6 +189,10 @@ def test_a_requested_message_is_sent_once_by_its_stream_and_unknown_ids_are_deni
     for no_stream in (9999, float("nan")):
         assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, no_stream)[0] == [mavlink.MAV_RESULT_DENIED]
     assert flight.autopilot.requested == {heartbeat}
+    flight.autopilot.requested.clear()
+    for value in (0.4, 0.5):
+        assert _command(flight, mavlink.MAV_CMD_REQUEST_MESSAGE, value)[0] == [mavlink.MAV_RESULT_ACCEPTED]
+    assert flight.autopilot.requested == {heartbeat, mavlink.MAVLINK_MSG_ID_SYS_STATUS}
 
 
 def test_default_streams_are_the_normal_link_s():

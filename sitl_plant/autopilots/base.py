@@ -132,21 +132,37 @@ class Autopilot:
         if msg.tc1 == 0:
             reply(mavlink.MAVLink_timesync_message(self.clock.boot_us(now_s) * 1000, msg.ts1))
 
-    def request_message(self, message_id: float) -> bool:
-        """MAV_CMD_REQUEST_MESSAGE (``param1`` the message id): one of the plant's messages (``STREAMED``)
-        goes out once at the next telemetry tick, whatever its stream's interval, and the stream keeps its
-        schedule; False for an id this emulator has no message for. ArduPilot queues it for its next send
+    def request_message(self, message_id: int | None) -> bool:
+        """MAV_CMD_REQUEST_MESSAGE, its ``param1`` read as the profile's firmware reads it (None: not a
+        number it can read): one of the plant's messages (``STREAMED``) goes out once at the next
+        telemetry tick, whatever its stream's interval, and the stream keeps its schedule; False for an
+        id this emulator has no message for. ArduPilot queues it for its next send
         (``GCS_MAVLINK::handle_command_request_message``, GCS_Common.cpp: ``send_message(id)``, FAILED for
         an id with no ``ap_message``); PX4 has the message's stream send it
         (``MavlinkReceiver::handle_request_message_command``, mavlink_receiver.cpp: DENIED with no stream).
         The real firmwares know many more messages than these seven."""
-        if not math.isfinite(message_id) or message_id != int(message_id) or int(message_id) not in STREAMED:
+        if message_id is None or message_id not in STREAMED:
             return False
-        self.requested.add(int(message_id))
+        self.requested.add(message_id)
         return True
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
+
+
+def truncated_id(value: float) -> int | None:
+    """A float parameter as ArduPilot casts it to an id, ``(uint32_t)packet.param1``: toward zero; None
+    where C leaves the cast undefined (NaN, infinite, negative, too large)."""
+    return int(value) if math.isfinite(value) and 0 <= value < 2**32 else None
+
+
+def rounded_id(value: float) -> int | None:
+    """A float parameter as PX4 reads a message id, ``(uint16_t)roundf(param1)``: to the nearest, halves
+    away from zero; None where the cast is undefined."""
+    if not math.isfinite(value):
+        return None
+    nearest = math.floor(abs(value) + 0.5) * (1 if value >= 0 else -1)
+    return nearest if 0 <= nearest < 2**16 else None
 
 
 def finite(*values) -> bool:

@@ -67,7 +67,7 @@ from .px4_navigator import DEFAULTS as NAVIGATOR_DEFAULTS, HOLD, LAND, RETURN, N
 from .px4_navigator import INTEGER_PARAMS as NAVIGATOR_INTEGER_PARAMS
 from .base import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, STREAMED, SYS_STATUS_ID,
-    Autopilot, Fleet, Setpoint, param_name, param_value,
+    Autopilot, Fleet, Setpoint, param_name, param_value, rounded_id,
 )
 from ..clock import BootClock
 from ..motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces
@@ -425,7 +425,7 @@ class PX4Vehicle(Autopilot):
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             reply(self._ack(cmd, self._set_message_interval(msg), msg))
         elif cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if self.request_message(msg.param1)
+            reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED if self.request_message(rounded_id(msg.param1))
                             else mavlink.MAV_RESULT_DENIED, msg))
         elif cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             reply(self._ack(cmd, mavlink.MAV_RESULT_ACCEPTED, msg))
