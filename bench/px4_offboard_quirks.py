@@ -124,7 +124,11 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
         shutil.rmtree(workdir, ignore_errors=True)
     failsafe = next((t for t, text in texts if t > STREAM_STOP_S and text.startswith("Failsafe activated")), None)
     return {**_summary(roll_t, roll, modes, STREAM_STOP_S, STREAM_RESUME_S), "heartbeat_period_s": 1.0,
-            "failsafe_text_after_s": None if failsafe is None else failsafe - STREAM_STOP_S}
+            "failsafe_text_after_s": None if failsafe is None else failsafe - STREAM_STOP_S,
+            # what the firmware said around the loss (its failsafe names the action it took), and the
+            # HEARTBEAT modes seen then: for a run whose loss did not go as the others did
+            "texts_in_loss": [(round(t, 3), text) for t, text in texts if STREAM_STOP_S - 1.0 <= t <= STREAM_RESUME_S + 1.0],
+            "modes_in_loss": [(round(t, 3), f"{m:#x}") for t, m in modes if STREAM_STOP_S - 1.0 <= t <= STREAM_RESUME_S + 1.0]}
 
 
 def profile_quirks() -> dict:
