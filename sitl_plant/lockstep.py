@@ -60,6 +60,61 @@ class Lockstep:
             if (tick, vehicle.index) not in self._first_arrival:
                 self._first_arrival[(tick, vehicle.index)] = (sent, arrival_ns)
 
+    def _note_setpoint(self, i: int, stamp_ms: float) -> None:
+        """A setpoint from vehicle ``i`` reached its socket, stamped ``stamp_ms`` (plant ms, unrounded)."""
+        self._newest_setpoint_ms[i] = max(self._newest_setpoint_ms[i], stamp_ms)
+        self._setpoint_arrivals[i] += 1
+
+    def _answers(self, i: int, tick: int, period_ms: int, flying: bool, arrivals_at_hold: int = 0) -> bool:
+        """Whether vehicle ``i``'s newest setpoint answers the state of ``tick``, which the plant has held
+        since its setpoint count was ``arrivals_at_hold``.
+
+        Before the flight (and at its first tick, or for a vehicle not credited in flight yet): its
+        stamp, rounded to a tick, is ``tick`` or later. In flight, reckoned from the last answer
+        credited to it: credited at the tick before, any setpoint since; after a gap, a stamp about
+        one period newer for each tick since. The ground controller's
+        mapping of the vehicle's clock onto ours is only as good as TIMESYNC over the link makes it:
+        over a delayed link a few milliseconds off, and at 2.5 ms off its stamps fall half way
+        between two ticks. By their absolute value such a vehicle's answers were taken for the next
+        tick's (the plant then stepped on at that tick without waiting for it, and where its answer
+        fell was the processes' race: delayed-link lockstep runs did not repeat) or for the tick
+        before (the plant waited out its straggler time, 0.3 s, for an answer that had come: the
+        same 15 s flight took 17 s or 35 s of wall time). Reckoned from the last one, the mapping
+        does not count from one tick to the next, and after a gap only its change over the gap: a
+        late answer to a tick already stepped past (half a period or more short) is still told from
+        the answer to this one.
+        """
+        credited = self._credited[i] if flying else None
+        if credited is None:
+            return self._raw_setpoint_tick[i] >= tick
+        last_tick, last_ms, last_arrivals = credited
+        if tick <= last_tick:
+            return True
+        if tick - last_tick == period_ms and self._setpoint_arrivals[i] > max(last_arrivals, arrivals_at_hold):
+            # It answered the tick before, so the next setpoint to come in this hold is this tick's, whatever
+            # its stamp: the ground controller sends one per vehicle per tick, and the socket neither
+            # duplicates nor reorders (the uplink's impairment acts after this count).
+            return True
+        return self._newest_setpoint_ms[i] >= last_ms + (tick - last_tick) - period_ms / 2
+
+    def _being_answered(self, i: int, previous_tick: int, flying: bool) -> bool:
+        """Whether the ground controller answers vehicle ``i`` now: in flight, it was credited with an answer
+        at ``previous_tick`` or a setpoint has come since its last one; before, its stamps reach that tick."""
+        credited = self._credited[i] if flying else None
+        if credited is None:
+            return self._raw_setpoint_tick[i] >= previous_tick
+        return credited[0] >= previous_tick or self._setpoint_arrivals[i] > credited[2]
+
+    def _credit(self, vehicles, tick: int, flying: bool) -> None:
+        """In flight: ``vehicles`` answered ``tick``; their next answers are reckoned from their newest stamps."""
+        if not flying:
+            return
+        for i in vehicles:
+            # A wait for an older tick (a vehicle's delayed state released between two ticks) moves nothing.
+            if self._credited[i] is None or tick > self._credited[i][0]:
+                self._credited[i] = (tick, self._newest_setpoint_ms[i], self._setpoint_arrivals[i])
+            self._tick_answered.add((tick, i))
+
     def _locked(self) -> bool:
         """Lockstep holds the clock for the ground station in flight; with real firmware, from the start:
         a firmware's state at take-off depends on when in its time each command reached it."""
@@ -76,14 +131,16 @@ class Lockstep:
         """
         deadline = time.monotonic() + self.lockstep_timeout_s
         first_seen = None
-        previous_tick = tick - int(round(self.steps_per_tick * self.dt * 1000))
+        period_ms = int(round(self.steps_per_tick * self.dt * 1000))
+        previous_tick = tick - period_ms
         flying = self.phase == zenoh_link.PHASE_FLYING
+        arrivals_before = list(self._setpoint_arrivals)
         while not self._stop.is_set():
             self._process_inbox()
             # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
             candidates = ([i for i, v in enumerate(self.vehicles) if v.armed and not self._disarm_asked[i]] if flying
                           else list(range(len(self.vehicles))))
-            answered = [i for i in candidates if self._raw_setpoint_tick[i] >= tick]
+            answered = [i for i in candidates if self._answers(i, tick, period_ms, flying, arrivals_before[i])]
             if flying and tick == self._flying_draws_from_ms:
                 # The flight's first tick: every vehicle is expected, as whether its answer to the tick
                 # before (the release, answered on the wall clock) is in yet is the processes' race.
@@ -91,17 +148,25 @@ class Lockstep:
             else:
                 # Vehicles the ground controller answered last tick are expected now; one it has stopped
                 # answering (stale or lost) is not waited for, or the straggler wait would pace every tick.
-                expected = [i for i in candidates if self._raw_setpoint_tick[i] >= previous_tick] or (candidates if flying else [])
+                expected = [i for i in candidates if self._being_answered(i, previous_tick, flying)] or (candidates if flying else [])
             if all(i in answered for i in expected):
+                self._credit(answered, tick, flying)
                 return
             now = time.monotonic()
             if answered and first_seen is None:
                 first_seen = now
-            if first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S:
-                return
-            if now > deadline:
-                self.stats.lockstep_timeouts += 1
-                self.stats.lockstep_timeout_at_s.append(
-                    [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
+            timed_out = now > deadline
+            if (first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S) or timed_out:
+                # Those still missing whose setpoint did come during this hold: after a gap (or at the
+                # flight's first tick), a mapping of their clock that moved back by half a period or more.
+                # That setpoint is this tick's answer (the ground controller answers the tick it holds),
+                # and the next ones are reckoned from it.
+                moved = [i for i in expected if i not in answered and self._setpoint_arrivals[i] > arrivals_before[i]]
+                self.stats.lockstep_resyncs += len(moved) if flying else 0
+                self._credit(answered + moved, tick, flying)
+                if timed_out and not moved:
+                    self.stats.lockstep_timeouts += 1
+                    self.stats.lockstep_timeout_at_s.append(
+                        [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
                 return
             time.sleep(0.0001)

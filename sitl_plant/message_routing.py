@@ -76,6 +76,7 @@ class MessageRouting:
                 if kind == "SET_ATTITUDE_TARGET":
                     stamp = self._answered_tick(i, rx.message)
                     self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], stamp)
+                    self._note_setpoint(i, self._stamp_ms(i, rx.message))
                     self._tick_answered.add((stamp, i))  # the ground controller answered this state (before impairment)
                 elif kind == "COMMAND_LONG" and rx.message.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
                     # Counted on arrival too: a delayed uplink keeps the vehicle armed for a while after the
@@ -123,6 +124,12 @@ class MessageRouting:
         if self._is_firmware(i):
             return self._released_tick
         return self._state_tick_ms(i, int(msg.time_boot_ms))
+
+    def _stamp_ms(self, i, msg) -> float:
+        """A setpoint's stamp in plant ms, not rounded to a tick (a firmware vehicle's: the newest state sent)."""
+        if self._is_firmware(i):
+            return float(self._released_tick)
+        return self.vehicles[i].clock.sim_time(int(msg.time_boot_ms) / 1e3) * 1e3
 
     def _is_firmware(self, i) -> bool:
         return getattr(self.vehicles[i], "to_firmware", None) is not None

@@ -54,6 +54,9 @@ class PlantStats:
     overruns: int = 0
     lockstep_timeouts: int = 0
     lockstep_timeout_at_s: list = field(default_factory=list)  # sim time of each timeout and what it waited for
+    # In flight, answers credited at the straggler wait's end because their stamps had moved back by half a
+    # period or more (sitl_plant.lockstep.Lockstep._answers): each one cost that wait.
+    lockstep_resyncs: int = 0
     latency_ms: list = field(default_factory=list)
     ticks_without_setpoint: int = 0
     slack_ticks: int = 0

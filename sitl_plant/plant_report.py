@@ -29,6 +29,7 @@ class PlantReport:
             "lockstep_timeout_s": self.lockstep_timeout_s if self.config.lockstep else None,
             "lockstep_timeouts": self.stats.lockstep_timeouts,
             "lockstep_timeout_at_s": self.stats.lockstep_timeout_at_s[:100],
+            "lockstep_resyncs": self.stats.lockstep_resyncs,
             "ticks_without_setpoint": self.stats.ticks_without_setpoint,
             "slack_ticks": self.stats.slack_ticks,
             "inbox_overflows": self.stats.inbox_overflows,

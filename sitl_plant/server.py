@@ -26,6 +26,7 @@ lockstep :mod:`.lockstep`; the report :mod:`.plant_report`.
 from __future__ import annotations
 
 import itertools
+import math
 import logging
 import queue
 import signal
@@ -152,6 +153,10 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self._incoming: list = []  # heap: (release sim time, order, vehicle, ReceivedMessage)
         self._order = itertools.count()
         self._raw_setpoint_tick = [-1] * n  # newest stamp of a setpoint datagram that reached each socket
+        # Lockstep's reckoning of which tick each setpoint answers (sitl_plant.lockstep.Lockstep._answers):
+        self._newest_setpoint_ms = [-math.inf] * n  # the newest stamp, in plant ms, not rounded to a tick
+        self._setpoint_arrivals = [0] * n
+        self._credited: list = [None] * n  # in flight: (tick ms, stamp ms, arrivals) of the last answer credited
         self._disarm_asked = [False] * n  # the last arm/disarm command that reached each socket was a disarm
         self._awaiting_tick: int | None = None  # lockstep: a payload sample of this tick was released to the GCS
         self._flying_draws_from_ms: int | None = None  # the first tick whose setpoints draw from the flight's streams
