@@ -23,15 +23,17 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
 
 
 def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
-    """Two lockstep cells flown two at a time, then one after the other: the same outcomes, margins
-    and RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
-    0.3374 and 0.3276-0.3396 m. The 0 ms cell (loss only) repeats bit for bit, beside another flight
-    or alone (a CI run gave it 0.3374 against 0.3356 m before the set-up's last setpoints took draws of
-    their own: docs/faults.md, "Lockstep with impairment"). The 20 ms cell does not: over a delayed link a TIMESYNC answer's timing depends on the
-    processes' timing (docs/faults.md, "Lockstep with impairment"); the parallel and serial 20 ms cells
-    differed by 1.3e-2 (0.3316 against 0.3275 m) in a CI run beside the rest of the suite, and by 5.5e-2
-    (0.3061 against 0.3239 m) in a serial suite run on 2026-12-23, so its RMS is compared to 0.1
-    relative, and the map (outcomes, margins) exactly."""
+    """Two lockstep cells flown two at a time, then one after the other: the same outcomes and margins,
+    and the same RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
+    0.3374 and 0.3251 m. The 0 ms cell (loss only) repeats bit for bit (a CI run gave it 0.3374 against
+    0.3356 m before the set-up's last setpoints took draws of their own: docs/faults.md, "Lockstep with
+    impairment"). The 20 ms cell repeats to 2e-6 relative (0.32511559-0.32511626 m in six runs on
+    2026-12-25): the runs part by 1e-6 m from about 0.6 s into the flight, and their ground controllers'
+    clock mappings differ (by 1 us, and in one run by 2.5 ms): a TIMESYNC answer over the delayed link
+    is still timed at one tick or another as the processes' timing falls. Before the plant reckoned which tick a setpoint answers from
+    the vehicle's last answer, the parallel and serial 20 ms cells differed by 1.3e-2 relative in a CI
+    run and by 5.5e-2 in a serial suite run (2026-12-23), so they are held to 1e-4 relative (50 times
+    the spread measured)."""
     runs = {}
     for workers in (2, 1):
         config = SweepConfig(delays_ms=(0, 20), losses_pct=(10,), compensation=(True,), duration_s=3.0,
@@ -47,5 +49,5 @@ def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
         assert (a["delay_ms"], a["loss_pct"]) == (b["delay_ms"], b["loss_pct"])
         if a["delay_ms"] == 0:
             assert a["rms_m"] == b["rms_m"], (a, b)
-        assert abs(a["rms_m"] - b["rms_m"]) <= 0.1 * b["rms_m"], (a, b)
+        assert abs(a["rms_m"] - b["rms_m"]) <= 1e-4 * b["rms_m"], (a, b)
         assert 0.1 < a["rms_m"] < 1.0, a  # 3x the measured 0.34 m above; a take-off that went nowhere below
