@@ -191,6 +191,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             self._expect_next_tick(state_ms, new_payload)
             self.in_gap = not new_payload
             phase = payload.header.phase
+            if self.config.lockstep and phase == zenoh_link.PHASE_FLYING:
+                self.links.time_held_replies(state_ms / 1000.0)
             if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
                 self._sync_clocks_exactly()  # before any of this tick's vehicle times is looked at
             self.last_phase = phase

@@ -181,6 +181,7 @@ class VehicleLinks:
         self._poller_generation = -1
         self._idle = None
         self.reference = reference  # None: no reference clock (tests that only talk MAVLink)
+        self.held_replies: list = []  # lockstep flight: TIMESYNC answers to earlier ticks, for time_held_replies
         self.unknown_sources = 0
         self.unknown_systems: set[int] = set()  # vehicles heard whose system id is not in the description
         self.foreign_sources: dict[tuple[int, str], int] = {}  # (system id, where from) -> packets dropped
@@ -490,9 +491,27 @@ class VehicleLinks:
     def _timesync(self, v: VehicleTelemetry, msg, rx) -> None:
         if msg.tc1 != 0:  # the answer to one of our requests
             if self.reference is not None and (now := self.reference.now_s(rx.arrival_ns)) is not None:
+                if self.reference.held() and msg.ts1 / 1e9 < now - 1e-6:
+                    # Asked at an earlier tick of a lockstep flight: the link delayed it, and the plant sent
+                    # it while it stepped on from the tick we hold. It is timed at the next tick's cycle
+                    # (time_held_replies), not now: now is whichever tick we happen to hold when its
+                    # datagram is read, which was the tick before or this one as the processes' timing fell.
+                    self.held_replies.append((v, int(msg.tc1), int(msg.ts1)))
+                    return
                 v.clock.on_reply(int(msg.tc1), int(msg.ts1), now)
         else:  # the vehicle asks for our time (ArduPilot does, to measure its link): answer in ns
             self._send(v.system_id, mavlink.MAVLink_timesync_message(time.monotonic_ns(), msg.ts1))
+
+    def time_held_replies(self, tick_s: float) -> None:
+        """A lockstep flight's cycle for the tick ``tick_s``: the TIMESYNC answers to requests of earlier ticks
+        read since the last cycle's are timed at this tick. They are what the plant sent after our last
+        cycle's setpoints (it cannot step on before them) and before this tick's end (which the cycle's
+        wait for its inputs reads before its last poll: gcs.input_wait): the answer the plant sent at this
+        tick is timed at it, one it sent between two ticks (a link's jitter) up to a period late, and
+        each the same in every run."""
+        replies, self.held_replies = self.held_replies, []
+        for v, tc1_ns, ts1_ns in replies:
+            v.clock.on_reply(tc1_ns, ts1_ns, tick_s)
 
     def request_timesync(self, system_ids) -> None:
         """One TIMESYNC request to each vehicle, stamped with the reference time now (see .clocks)."""

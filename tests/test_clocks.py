@@ -9,7 +9,9 @@ import pytest
 
 from gcs.clocks import LEAD_WINDOW, ReferenceClock, VehicleClock
 from gcs.inputs import InputHealth, reference_now
+from gcs.vehicles import VehicleLinks
 from protocol import zenoh_link
+from protocol.mavlink_link import ReceivedMessage, mavlink, new_encoder, new_parser
 from sitl_plant.clock import BootClock, vehicle_clocks
 
 
@@ -177,3 +179,55 @@ def test_a_mapping_that_runs_ahead_of_held_ticks_is_corrected_and_a_lagging_one_
         tick = 41_000 + 5 * k
         lagging.observe_held_tick(lagging.reference_ms(int(tick - 20 + 1e3 * lagging.offset_s)) - tick)
     assert lagging.lead_ms == 0
+
+
+class _HeldTick:
+    """A lockstep flight's reference clock as VehicleLinks reads it: held at the newest payload sample's tick."""
+
+    def __init__(self, tick_s: float):
+        self.tick_s = tick_s
+
+    def held(self) -> bool:
+        return True
+
+    def now_s(self, mono_ns: int | None = None) -> float:
+        return self.tick_s
+
+
+def _timesync_from_vehicle_1(tc1_ns: int, ts1_ns: int) -> ReceivedMessage:
+    msg = mavlink.MAVLink_timesync_message(tc1_ns, ts1_ns)
+    return ReceivedMessage(new_parser().parse_buffer(msg.pack(new_encoder(1, 1)))[0], ("127.0.0.1", 40001), 0, b"")
+
+
+@pytest.mark.parametrize("read_at_s", [5.035, 5.040])
+def test_a_delayed_timesync_answer_in_a_lockstep_flight_is_timed_at_the_next_cycles_tick(read_at_s):
+    """Both legs delayed 20 ms: the answer to the request of tick 5.000 s leaves the plant at 5.040 s,
+    and its datagram was read while the ground controller still held 5.035 s in some runs and 5.040 s
+    in others (a round trip of 35 ms maps the clock 2.5 ms ahead; measured, 35 ms in every exchange of
+    a `delay=20ms` lockstep flight). Read at either, it is timed at the next cycle's tick: 40 ms."""
+    vehicle = BootClock(offset_s=100.0, drift=0.0)
+    links = VehicleLinks([1], ("127.0.0.1", 0), reference=_HeldTick(read_at_s))
+    try:
+        clock = links.vehicles[1].clock
+        links._handle(_timesync_from_vehicle_1(vehicle.boot_us(5.020) * 1000, 5_000_000_000))
+        assert not clock.synced  # not timed where it happened to be read
+        links.time_held_replies(5.040)
+        assert clock.round_trip_s == pytest.approx(0.040, abs=1e-9)
+        assert clock.offset_s == pytest.approx(100.0, abs=1e-9)
+        links.time_held_replies(5.045)  # timed once
+        assert clock.replies == 1
+    finally:
+        links.close()
+
+
+def test_an_answer_within_the_tick_it_was_asked_at_is_timed_at_once():
+    """Over a link that does not delay it, the answer to a request of the tick held comes while that tick
+    is held: its round trip is 0, and it is not put off to the next cycle (a period late)."""
+    vehicle = BootClock(offset_s=100.0, drift=0.0)
+    links = VehicleLinks([1], ("127.0.0.1", 0), reference=_HeldTick(5.0))
+    try:
+        links._handle(_timesync_from_vehicle_1(vehicle.boot_us(5.0) * 1000, 5_000_000_000))
+        clock = links.vehicles[1].clock
+        assert clock.synced and clock.round_trip_s == 0.0 and clock.offset_s == pytest.approx(100.0, abs=1e-9)
+    finally:
+        links.close()

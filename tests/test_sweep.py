@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from gcs.sweep import SweepConfig, margins, run_sweep
 
 
@@ -23,17 +25,14 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
 
 
 def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
-    """Two lockstep cells flown two at a time, then one after the other: the same outcomes and margins,
-    and the same RMS. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
-    0.3374 and 0.3251 m. The 0 ms cell (loss only) repeats bit for bit (a CI run gave it 0.3374 against
-    0.3356 m before the set-up's last setpoints took draws of their own: docs/faults.md, "Lockstep with
-    impairment"). The 20 ms cell repeats to 2e-6 relative (0.32511559-0.32511626 m in six runs on
-    2026-12-25): the runs part by 1e-6 m from about 0.6 s into the flight, and their ground controllers'
-    clock mappings differ (by 1 us, and in one run by 2.5 ms): a TIMESYNC answer over the delayed link
-    is still timed at one tick or another as the processes' timing falls. Before the plant reckoned which tick a setpoint answers from
-    the vehicle's last answer, the parallel and serial 20 ms cells differed by 1.3e-2 relative in a CI
-    run and by 5.5e-2 in a serial suite run (2026-12-23), so they are held to 1e-4 relative (50 times
-    the spread measured)."""
+    """Two lockstep cells flown two at a time, then one after the other: the same outcomes, margins
+    and RMS, bit for bit. Measured (3 s flights from rest, RMS over the whole flight, take-off included):
+    0.3374 and 0.3254 m. The 0 ms cell (loss only) has repeated since the set-up's last setpoints took
+    draws of their own (a CI run gave it 0.3374 against 0.3356 m before: docs/faults.md, "Lockstep with
+    impairment"); the 20 ms cell since the plant reckons which tick a setpoint answers from the
+    vehicle's last answer, and the ground controller times a delayed TIMESYNC answer at the next
+    cycle's tick (before, parallel and serial 20 ms cells differed by 1.3e-2 relative in a CI run and
+    by 5.5e-2 in a serial suite run, 2026-12-23; with the first change alone, by 2e-6)."""
     runs = {}
     for workers in (2, 1):
         config = SweepConfig(delays_ms=(0, 20), losses_pct=(10,), compensation=(True,), duration_s=3.0,
@@ -47,7 +46,9 @@ def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
     assert parallel["margins_ms"] == serial["margins_ms"] == {"with_compensation": {"10%": 20}}
     for a, b in zip(parallel["cells"], serial["cells"]):
         assert (a["delay_ms"], a["loss_pct"]) == (b["delay_ms"], b["loss_pct"])
-        if a["delay_ms"] == 0:
-            assert a["rms_m"] == b["rms_m"], (a, b)
-        assert abs(a["rms_m"] - b["rms_m"]) <= 1e-4 * b["rms_m"], (a, b)
+        assert a["rms_m"] == b["rms_m"], (a, b)
         assert 0.1 < a["rms_m"] < 1.0, a  # 3x the measured 0.34 m above; a take-off that went nowhere below
+    # Over the 20 ms link each way the ground controller measured the round trip it is: 40 ms, exactly
+    # (the plant's ticks), in most of its exchanges (those of the set-up, in real time, are not).
+    clocks = json.loads((tmp_path / "workers1" / "cells" / "d20_l10_comp" / "summary.json").read_text())["vehicle_clocks"]
+    assert [c["round_trip_ms"]["p50"] for c in clocks.values()] == pytest.approx([40.0] * 3, abs=1e-6), clocks
