@@ -72,8 +72,8 @@ class Lockstep:
         Before the flight (and at its first tick, or for a vehicle not credited in flight yet): its
         stamp, rounded to a tick, is ``tick`` or later. In flight, reckoned from the last answer
         credited to it: credited at the tick before, any setpoint since; after a gap, a stamp about
-        one period newer for each tick since. The ground controller's
-        mapping of the vehicle's clock onto ours is only as good as TIMESYNC over the link makes it:
+        one period newer for each tick since. The ground controller's mapping of the vehicle's clock
+        onto ours is only as good as TIMESYNC over the link makes it:
         over a delayed link a few milliseconds off, and at 2.5 ms off its stamps fall half way
         between two ticks. By their absolute value such a vehicle's answers were taken for the next
         tick's (the plant then stepped on at that tick without waiting for it, and where its answer

@@ -26,8 +26,8 @@ lockstep :mod:`.lockstep`; the report :mod:`.plant_report`.
 from __future__ import annotations
 
 import itertools
-import math
 import logging
+import math
 import queue
 import signal
 import threading
