@@ -65,35 +65,31 @@ class Lockstep:
         self._newest_setpoint_ms[i] = max(self._newest_setpoint_ms[i], stamp_ms)
         self._setpoint_arrivals[i] += 1
 
-    def _answers(self, i: int, tick: int, period_ms: int, flying: bool, arrivals_at_hold: int = 0) -> bool:
-        """Whether vehicle ``i``'s newest setpoint answers the state of ``tick``, which the plant has held
-        since its setpoint count was ``arrivals_at_hold``.
+    def _answers(self, i: int, tick: int, period_ms: int, flying: bool) -> bool:
+        """Whether vehicle ``i``'s newest setpoint answers the state of ``tick``.
 
         Before the flight (and at its first tick, or for a vehicle not credited in flight yet): its
         stamp, rounded to a tick, is ``tick`` or later. In flight, reckoned from the last answer
-        credited to it: credited at the tick before, any setpoint since; after a gap, a stamp about
-        one period newer for each tick since. The ground controller's mapping of the vehicle's clock
-        onto ours is only as good as TIMESYNC over the link makes it:
+        credited to it: a stamp about one period newer for each tick since. The ground controller's
+        mapping of the vehicle's clock onto ours is only as good as TIMESYNC over the link makes it:
         over a delayed link a few milliseconds off, and at 2.5 ms off its stamps fall half way
         between two ticks. By their absolute value such a vehicle's answers were taken for the next
         tick's (the plant then stepped on at that tick without waiting for it, and where its answer
         fell was the processes' race: delayed-link lockstep runs did not repeat) or for the tick
         before (the plant waited out its straggler time, 0.3 s, for an answer that had come: the
-        same 15 s flight took 17 s or 35 s of wall time). Reckoned from the last one, the mapping
-        does not count from one tick to the next, and after a gap only its change over the gap: a
-        late answer to a tick already stepped past (half a period or more short) is still told from
-        the answer to this one.
+        same 15 s flight took 17 s or 35 s of wall time). Reckoned from the last one, only the
+        mapping's change since counts, and a late answer to a tick already stepped past (half a
+        period or more short) is still told from the answer to this one. (Taking any setpoint that
+        came in the hold after one credited at the tick before, whatever its stamp, kept a plant that
+        had stepped on early at the flight's first tick, on a release answer whose vehicle's mapping
+        ran ahead, a tick ahead of that vehicle for the rest of the flight: a CI run's loss-only
+        sweep cell parted so. Its stamps, once the mapping is exact, bring it back.)
         """
         credited = self._credited[i] if flying else None
         if credited is None:
             return self._raw_setpoint_tick[i] >= tick
-        last_tick, last_ms, last_arrivals = credited
+        last_tick, last_ms, _ = credited
         if tick <= last_tick:
-            return True
-        if tick - last_tick == period_ms and self._setpoint_arrivals[i] > max(last_arrivals, arrivals_at_hold):
-            # It answered the tick before, so the next setpoint to come in this hold is this tick's, whatever
-            # its stamp: the ground controller sends one per vehicle per tick, and the socket neither
-            # duplicates nor reorders (the uplink's impairment acts after this count).
             return True
         return self._newest_setpoint_ms[i] >= last_ms + (tick - last_tick) - period_ms / 2
 
@@ -140,7 +136,7 @@ class Lockstep:
             # In flight the armed vehicles; before it (real firmware), whichever the ground station answers.
             candidates = ([i for i, v in enumerate(self.vehicles) if v.armed and not self._disarm_asked[i]] if flying
                           else list(range(len(self.vehicles))))
-            answered = [i for i in candidates if self._answers(i, tick, period_ms, flying, arrivals_before[i])]
+            answered = [i for i in candidates if self._answers(i, tick, period_ms, flying)]
             if flying and tick == self._flying_draws_from_ms:
                 # The flight's first tick: every vehicle is expected, as whether its answer to the tick
                 # before (the release, answered on the wall clock) is in yet is the processes' race.
@@ -157,8 +153,8 @@ class Lockstep:
                 first_seen = now
             timed_out = now > deadline
             if (first_seen is not None and now - first_seen > LOCKSTEP_STRAGGLER_S) or timed_out:
-                # Those still missing whose setpoint did come during this hold: after a gap (or at the
-                # flight's first tick), a mapping of their clock that moved back by half a period or more.
+                # Those still missing whose setpoint did come during this hold: a mapping of their clock
+                # that moved back by half a period or more (or one behind at the flight's first tick).
                 # That setpoint is this tick's answer (the ground controller answers the tick it holds),
                 # and the next ones are reckoned from it.
                 moved = [i for i in expected if i not in answered and self._setpoint_arrivals[i] > arrivals_before[i]]

@@ -124,14 +124,29 @@ def test_a_late_answer_to_a_tick_stepped_past_is_not_taken_for_the_next_ones():
     assert plant._credited[2][:2] == (4535, 4535.0)
 
 
-def test_a_mapping_moved_back_by_more_than_half_a_period_is_followed_at_once():
+def test_a_plant_that_stepped_on_early_at_the_first_tick_waits_for_the_next_answer():
+    """Vehicle 1's mapping ran 3 ms ahead before the flight: its answer to the release (4520) maps to
+    4523, and counts for the first tick, 4525, whose answer it has not sent yet. Once the flight's
+    mapping is exact its answer to 4525 comes, in 4530's hold: not taken for 4530's, which the plant
+    waits for (20 ms later). Taking any setpoint that came in the hold after one credited at the tick
+    before, the plant stayed a tick ahead of the vehicle for the rest of a CI run's flight."""
+    plant = _Plant([FIRST_TICK_MS - 5] * 3, [(0.0, 0, 4523.0), (0.01, 1, 4525.0), (0.01, 2, 4525.0)])
+    plant._wait_for_setpoints(FIRST_TICK_MS)
+    plant.arrive([(0.0, 0, 4525.0), (0.0, 1, 4530.0), (0.0, 2, 4530.0), (0.02, 0, 4530.0)])
+    assert plant.wait(4530) >= 0.02
+    assert [c[:2] for c in plant._credited] == [(4530, 4530.0)] * 3 and plant.stats.lockstep_resyncs == 0
+
+
+def test_a_mapping_moved_back_by_more_than_half_a_period_costs_one_straggler_wait():
     """Vehicle 3's mapping moves 4 ms back between two ticks (a new TIMESYNC exchange): its answer to
-    4530 looks like one to the tick before. Answered at 4525, its next setpoint is 4530's whatever its
-    stamp: taken at once (by its stamp, a straggler wait)."""
+    4530 looks like a late one to 4525. Once the straggler time is out it is taken as 4530's (it came
+    during that hold) and counted; the next tick's answer is then taken at once."""
     plant = _flying([4525.0, 4525.0, 4525.0])
     plant.arrive([(0.0, 0, 4530.0), (0.0, 1, 4530.0), (0.0, 2, 4526.0)])
-    assert plant.wait(4530) < 0.2
-    assert plant._credited[2][:2] == (4530, 4526.0) and plant.stats.lockstep_resyncs == 0
+    assert plant.wait(4530) >= LOCKSTEP_STRAGGLER_S
+    assert plant._credited[2][:2] == (4530, 4526.0) and plant.stats.lockstep_resyncs == 1
+    plant.arrive([(0.0, 0, 4535.0), (0.0, 1, 4535.0), (0.0, 2, 4531.0)])
+    assert plant.wait(4535) < 0.2 and plant.stats.lockstep_resyncs == 1
 
 
 def test_after_a_gap_a_mapping_moved_back_costs_one_straggler_wait():
