@@ -48,8 +48,11 @@ class Lockstep:
         from, on that vehicle's own clock (its mapping of our clock onto the vehicle's).
         """
         period_ms = 1000.0 / self.config.telemetry_rate_hz
-        sim_ms = self.vehicles[i].clock.sim_time(stamp_ms / 1e3) * 1e3
-        return int(round(round(sim_ms / period_ms) * period_ms))
+        return int(round(round(self._stamp_sim_ms(i, stamp_ms) / period_ms) * period_ms))
+
+    def _stamp_sim_ms(self, i: int, stamp_ms: int) -> float:
+        """A setpoint stamped ``stamp_ms`` on vehicle ``i``'s clock, in plant ms (not rounded to a tick)."""
+        return self.vehicles[i].clock.sim_time(stamp_ms / 1e3) * 1e3
 
     def _record_latency(self, vehicle, arrival_ns):
         tick = (self._released_tick if self._is_firmware(vehicle.index)

@@ -129,7 +129,7 @@ class MessageRouting:
         """A setpoint's stamp in plant ms, not rounded to a tick (a firmware vehicle's: the newest state sent)."""
         if self._is_firmware(i):
             return float(self._released_tick)
-        return self.vehicles[i].clock.sim_time(int(msg.time_boot_ms) / 1e3) * 1e3
+        return self._stamp_sim_ms(i, int(msg.time_boot_ms))
 
     def _is_firmware(self, i) -> bool:
         return getattr(self.vehicles[i], "to_firmware", None) is not None

@@ -54,8 +54,9 @@ class PlantStats:
     overruns: int = 0
     lockstep_timeouts: int = 0
     lockstep_timeout_at_s: list = field(default_factory=list)  # sim time of each timeout and what it waited for
-    # In flight, answers credited at the straggler wait's end, their stamps short by half a period or more
-    # (a mapping moved back, or one behind at the flight's first tick: sitl_plant.lockstep.Lockstep._answers): each cost that wait.
+    # In flight, answers credited at the straggler wait's end, their stamps short by half a period or
+    # more (a mapping moved back, or one behind at the flight's first tick:
+    # sitl_plant.lockstep.Lockstep._answers): each cost that wait.
     lockstep_resyncs: int = 0
     latency_ms: list = field(default_factory=list)
     ticks_without_setpoint: int = 0

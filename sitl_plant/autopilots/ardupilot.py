@@ -53,7 +53,7 @@ from protocol.mavlink_link import (
 )
 
 from . import ardupilot_kernel as k
-from .base import HEARTBEAT_ID, STREAMED, Autopilot, Fleet, Setpoint, param_name, param_value, truncated_id
+from .base import HEARTBEAT_ID, STREAMED, Autopilot, Fleet, Setpoint, param_name, param_value
 from . import rotations
 from ..clock import BootClock
 from ..motors import AIRFRAME, MAX_ROTORS, airframe_record, rotor_forces
@@ -336,7 +336,7 @@ class ArduCopter(Autopilot):
         if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             return self._set_message_interval(msg), None
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
-            return (mavlink.MAV_RESULT_ACCEPTED if self.request_message(truncated_id(msg.param1)) else mavlink.MAV_RESULT_FAILED), None
+            return self.request_message_as_ardupilot(msg.param1), None
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return mavlink.MAV_RESULT_ACCEPTED, None
         return mavlink.MAV_RESULT_UNSUPPORTED, None

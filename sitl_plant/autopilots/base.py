@@ -146,6 +146,11 @@ class Autopilot:
         self.requested.add(message_id)
         return True
 
+    def request_message_as_ardupilot(self, param1: float) -> int:
+        """MAV_CMD_REQUEST_MESSAGE's result as ArduPilot gives it (``GCS_MAVLINK::handle_command_request_message``):
+        ``param1`` cast as ``(uint32_t)packet.param1``, ACCEPTED, or FAILED for an id with no message."""
+        return mavlink.MAV_RESULT_ACCEPTED if self.request_message(truncated_id(param1)) else mavlink.MAV_RESULT_FAILED
+
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
 

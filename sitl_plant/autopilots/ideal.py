@@ -28,7 +28,7 @@ from protocol.system import System, normalized_from_thrust
 
 from .base import (
     ATTITUDE_QUATERNION_ID, ATTITUDE_TARGET_ID, EKF_STATUS_REPORT_ID, HEARTBEAT_ID, LOCAL_POSITION_NED_ID, SYS_STATUS_ID,
-    SYSTEM_TIME_ID, Autopilot, Fleet, Setpoint, param_name, param_value, truncated_id,
+    SYSTEM_TIME_ID, Autopilot, Fleet, Setpoint, param_name, param_value,
 )
 from .ideal_law import compiled_moment
 from .rotations import level_attitude
@@ -192,7 +192,7 @@ class IdealAutopilot(Autopilot):
                                              else self.default_intervals_us[message_id])
             return mavlink.MAV_RESULT_ACCEPTED
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:  # as ArduPilot answers it (its HEARTBEAT is ArduPilot's)
-            return mavlink.MAV_RESULT_ACCEPTED if self.request_message(truncated_id(msg.param1)) else mavlink.MAV_RESULT_FAILED
+            return self.request_message_as_ardupilot(msg.param1)
         if cmd == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             return mavlink.MAV_RESULT_ACCEPTED
         return mavlink.MAV_RESULT_UNSUPPORTED
