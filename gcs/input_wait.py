@@ -168,8 +168,14 @@ class InputWaiting:
 
     # -- the loop --------------------------------------------------------------------
 
-    def _expect_next_tick(self, state_ms: int, new_payload: bool) -> None:
-        """The next tick's first input is due a period after this tick's first one arrived."""
+    def _expect_next_tick(self, state_ms: int, new_payload: bool, lockstep_flying: bool = False) -> None:
+        """The next tick's first input is due a period after this tick's first one arrived; in a lockstep
+        flight, as soon as this cycle's setpoints are sent, as the plant steps on when it has them. The
+        wait then polls from the start: a thread asleep in select() takes 0.2-0.3 ms to wake on this
+        virtual machine, about a quarter of a lockstep tick (docs/performance.md, "Lockstep throughput")."""
+        if lockstep_flying:
+            self.next_tick_ns = time.monotonic_ns()
+            return
         arrivals = [v.attitude_arrival_ns for v in self.vehicles
                     if abs(v.attitude_time_ms - state_ms) <= CLOCK_TOLERANCE_MS]
         if new_payload:

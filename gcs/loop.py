@@ -188,9 +188,9 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
                     tick_ms = int(round(payload.header.sim_time * 1000))
                     state_ms = tick_ms + int(whole_ticks(np.array([state_ms - tick_ms]), round(self.period * 1000),
                                                          CLOCK_TOLERANCE_MS)[0])
-            self._expect_next_tick(state_ms, new_payload)
-            self.in_gap = not new_payload
             phase = payload.header.phase
+            self._expect_next_tick(state_ms, new_payload, self.config.lockstep and phase == zenoh_link.PHASE_FLYING)
+            self.in_gap = not new_payload
             if self.config.lockstep and phase == zenoh_link.PHASE_FLYING:
                 self.links.time_held_replies(state_ms / 1000.0)
             if phase != self.last_phase and phase == zenoh_link.PHASE_FLYING and self.config.lockstep:
