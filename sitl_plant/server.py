@@ -126,6 +126,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self.slack_events = np.zeros(n, dtype=np.uint32)
         self._slack = np.zeros(n, dtype=bool)
         self._tick_sent_ns: dict[int, int] = {}
+        self._last_tick_sent_ms: int | None = None  # the newest key of _tick_sent_ns (max() of 2000 keys cost 20 us a tick)
         self._tick_answered: set = set()
         # What the receiving thread has read: from each vehicle's ground station (the address its
         # telemetry goes to) and its firmware, always queued and handled first; from anyone else,
@@ -384,8 +385,8 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         flying = self.phase == zenoh_link.PHASE_FLYING
         if flying and self._step_index == self._flight_start_step + self.steps_per_tick:
             self._restart_impairment(tick_ms)  # the first tick of telemetry in flight
-        if flying and self._tick_sent_ns:
-            prev = max(self._tick_sent_ns)
+        if flying and self._last_tick_sent_ms is not None:
+            prev = self._last_tick_sent_ms
             # a control period is missed when some armed vehicle got no setpoint computed from its state
             self.stats.ticks_without_setpoint += int(any((prev, v.index) not in self._tick_answered
                                                          for v in self.vehicles if v.armed and not self._disarm_asked[v.index]))
@@ -410,6 +411,7 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
 
         payload_bytes, link_bytes = self._zenoh_samples()
         self._tick_sent_ns[tick_ms] = time.monotonic_ns()
+        self._last_tick_sent_ms = tick_ms
         for i, data, address in attitude:  # the ground controller's inputs first
             self._send(i, data, address, tick_ms)
         if self.config.lockstep:
