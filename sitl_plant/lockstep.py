@@ -17,6 +17,7 @@ from protocol import zenoh_link
 # would not repeat. Only vehicles answered the tick before are waited for, so a vehicle the
 # ground controller stops answering costs this once, not every tick.
 LOCKSTEP_STRAGGLER_S = 0.3
+LOCKSTEP_POLL_S = 0.001  # the lockstep wait looks at its deadlines and stop flag at least this often
 
 # How long lockstep holds the clock for a tick no setpoint has answered. Where the links are impaired
 # (a tick's state lost or delayed on its way) or a firmware is in the loop (its own timing), some
@@ -168,4 +169,4 @@ class Lockstep:
                     self.stats.lockstep_timeout_at_s.append(
                         [round(self.sim_time, 3), self.phase, sorted(set(expected) - set(answered))])
                 return
-            time.sleep(0.0001)
+            self._await_datagrams(LOCKSTEP_POLL_S)

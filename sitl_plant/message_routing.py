@@ -1,6 +1,14 @@
-"""The plant's traffic: datagrams timestamped on arrival by a thread of their own, handled between
-physics steps (the ground stations' and firmwares' first, a flood from elsewhere bounded), each way
-through its link impairment, and the Zenoh samples published.
+"""The plant's traffic: datagrams timestamped on arrival, handled between physics steps (the ground
+stations' and firmwares' first, a flood from elsewhere bounded), each way through its link
+impairment, and the Zenoh samples published.
+
+In real time (and with a firmware in the loop) a thread of their own reads the sockets, so that an
+arrival is stamped when it happens, whatever the main loop is doing. In a lockstep flight of emulated
+vehicles the main loop reads them itself, between physics steps and while it waits for setpoints,
+asleep in ``select()`` on the sockets: a setpoint then wakes the thread that steps the plant, not a
+second thread that hands it over (which cost 0.1-0.2 ms of each 1 ms lockstep tick; docs/performance.md,
+"Where a lockstep tick's wall time went"). Nothing arrives in lockstep while the plant steps but the
+odd straggler, so the stamps are as good.
 
 A mixin of :class:`sitl_plant.server.PlantServer`: it uses the server's sockets (``endpoints``,
 firmware fleets), vehicles, guards, inboxes, impairment links and publishers.
@@ -30,32 +38,59 @@ class MessageRouting:
     """PlantServer's receiving, handling and sending (see the module docstring)."""
 
 
+    # Set by PlantServer.run: the sockets read, as {socket: (vehicle index, from its firmware)}, and
+    # whether the main loop reads them (a lockstep flight of emulated vehicles) or the receiving thread.
+    _sockets: dict = {}
+    _main_loop_reads = False
+
+    def _socket_sources(self) -> dict:
+        """Each vehicle's socket, and what the firmwares send (to pass on): {socket: (index, from firmware)}."""
+        sockets = {e.sock: (i, False) for i, e in enumerate(self.endpoints)}
+        for fleet in self.firmware_fleets:
+            sockets.update({sock: (i, True) for sock, i in fleet.telemetry_sockets()})
+        return sockets
+
     def _receive_loop(self):
-        """Timestamp datagrams as they arrive; the main loop handles them between physics steps."""
-        socks = {e.sock: (i, False) for i, e in enumerate(self.endpoints)}
-        for fleet in self.firmware_fleets:  # and what the firmwares send, to pass on
-            socks.update({sock: (i, True) for sock, i in fleet.telemetry_sockets()})
+        """The receiving thread: timestamp datagrams as they arrive; the main loop handles them between
+        physics steps."""
         while not self._stop.is_set():
             try:
-                ready, _, _ = select.select(list(socks), [], [], 0.05)
+                ready, _, _ = select.select(list(self._sockets), [], [], 0.05)
             except (OSError, ValueError):
                 return
-            for sock in ready:
-                i, from_firmware = socks[sock]
-                # at most RECEIVE_BURST, then the next socket: a flood on one cannot starve the others
-                for data, address in waiting_datagrams(sock, RECEIVE_BURST):
-                    item = (i, data, address, time.monotonic_ns(), from_firmware)
-                    if from_firmware or address == self.vehicles[i].gcs_address:
-                        self._inbox_trusted.put(item)
-                    elif self._inbox.qsize() >= INBOX_LIMIT:
-                        self.stats.inbox_overflows += 1  # a flood: dropped here, not queued without end
-                    else:
-                        self._inbox.put(item)
+            self._read_datagrams(ready)
+
+    def _read_datagrams(self, sockets) -> None:
+        """Timestamp and queue what is waiting on ``sockets`` (non-blocking)."""
+        for sock in sockets:
+            i, from_firmware = self._sockets[sock]
+            # at most RECEIVE_BURST, then the next socket: a flood on one cannot starve the others
+            for data, address in waiting_datagrams(sock, RECEIVE_BURST):
+                item = (i, data, address, time.monotonic_ns(), from_firmware)
+                if from_firmware or address == self.vehicles[i].gcs_address:
+                    self._inbox_trusted.put(item)
+                elif self._inbox.qsize() >= INBOX_LIMIT:
+                    self.stats.inbox_overflows += 1  # a flood: dropped here, not queued without end
+                else:
+                    self._inbox.put(item)
+
+    def _await_datagrams(self, timeout_s: float) -> None:
+        """A pause of the lockstep wait: until a datagram is waiting (at most ``timeout_s``) where the
+        main loop reads the sockets, else 0.1 ms (the receiving thread queues them meanwhile)."""
+        if not self._main_loop_reads:
+            time.sleep(0.0001)
+            return
+        try:
+            select.select(list(self._sockets), [], [], timeout_s)
+        except (OSError, ValueError):  # a socket closed under us: the loop is stopping
+            time.sleep(timeout_s)
 
     def _process_inbox(self):
         """What arrived, up to INBOX_PER_CALL datagrams (called every physics step, and while lockstep
         waits), the ground stations' and firmwares' first: the physics goes on under a flood from
         elsewhere, which waits in the inbox or is dropped."""
+        if self._main_loop_reads:
+            self._read_datagrams(self._sockets)
         for _ in range(INBOX_PER_CALL):
             try:
                 i, data, address, arrival_ns, from_firmware = self._inbox_trusted.get_nowait()

@@ -209,8 +209,12 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
             # Lockstep: after all of each tick (protocol.zenoh_link, "tick end"); unimpaired, it is no measurement.
             self._pub_tick_end = (session.declare_publisher(keys.tick_end, congestion_control=congestion, express=True)
                                   if self.config.lockstep else None)
-            receiver = threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True)
-            receiver.start()
+            self._sockets = self._socket_sources()
+            # Firmware flights keep the receiving thread in lockstep too: the firmware paces them, and its
+            # relayed telemetry is stamped as it comes (message_routing's docstring).
+            self._main_loop_reads = cfg.lockstep and not self.firmware_fleets
+            if not self._main_loop_reads:
+                threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True).start()
             # Said before the token goes up: whoever sees the plant ready can read where its vehicles are
             # (a test read the log between the two on a loaded machine, and found no line).
             log.info("plant up: %d vehicles at %s, GCS %s, zenoh %s, %s", self.system.n, self.vehicle_addresses,

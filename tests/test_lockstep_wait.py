@@ -51,6 +51,9 @@ class _Plant(Lockstep):
             self._raw_setpoint_tick[i] = max(self._raw_setpoint_tick[i], int(round(round(stamp_ms / 5) * 5)))
             self._note_setpoint(i, float(stamp_ms))
 
+    def _await_datagrams(self, timeout_s: float) -> None:
+        time.sleep(0.0001)
+
     def arrive(self, arrivals):
         """More of the inbox, due from now."""
         now = time.monotonic()
