@@ -37,7 +37,6 @@ log = logging.getLogger("sitl_plant")
 class MessageRouting:
     """PlantServer's receiving, handling and sending (see the module docstring)."""
 
-
     # Set by PlantServer.run: the sockets read, as {socket: (vehicle index, from its firmware)}, and
     # whether the main loop reads them (a lockstep flight of emulated vehicles) or the receiving thread.
     _sockets: dict = {}
@@ -56,7 +55,7 @@ class MessageRouting:
         while not self._stop.is_set():
             try:
                 ready, _, _ = select.select(list(self._sockets), [], [], 0.05)
-            except (OSError, ValueError):
+            except (OSError, ValueError):  # closed: the plant is stopping
                 return
             self._read_datagrams(ready)
 
@@ -74,23 +73,28 @@ class MessageRouting:
                 else:
                     self._inbox.put(item)
 
+    def _ready_sockets(self, timeout_s: float) -> list:
+        """The sockets with a datagram waiting, after at most ``timeout_s`` (0: at once)."""
+        try:
+            return select.select(list(self._sockets), [], [], timeout_s)[0]
+        except (OSError, ValueError):  # a socket closed under us: the loop is stopping
+            time.sleep(timeout_s)
+            return []
+
     def _await_datagrams(self, timeout_s: float) -> None:
         """A pause of the lockstep wait: until a datagram is waiting (at most ``timeout_s``) where the
         main loop reads the sockets, else 0.1 ms (the receiving thread queues them meanwhile)."""
-        if not self._main_loop_reads:
+        if self._main_loop_reads:
+            self._ready_sockets(timeout_s)
+        else:
             time.sleep(0.0001)
-            return
-        try:
-            select.select(list(self._sockets), [], [], timeout_s)
-        except (OSError, ValueError):  # a socket closed under us: the loop is stopping
-            time.sleep(timeout_s)
 
     def _process_inbox(self):
         """What arrived, up to INBOX_PER_CALL datagrams (called every physics step, and while lockstep
         waits), the ground stations' and firmwares' first: the physics goes on under a flood from
         elsewhere, which waits in the inbox or is dropped."""
-        if self._main_loop_reads:
-            self._read_datagrams(self._sockets)
+        if self._main_loop_reads:  # one select() for all, not a failing recvfrom() per idle socket
+            self._read_datagrams(self._ready_sockets(0.0))
         for _ in range(INBOX_PER_CALL):
             try:
                 i, data, address, arrival_ns, from_firmware = self._inbox_trusted.get_nowait()

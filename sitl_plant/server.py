@@ -128,9 +128,9 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self._tick_sent_ns: dict[int, int] = {}
         self._last_tick_sent_ms: int | None = None  # the newest key of _tick_sent_ns (max() of 2000 keys cost 20 us a tick)
         self._tick_answered: set = set()
-        # What the receiving thread has read: from each vehicle's ground station (the address its
-        # telemetry goes to) and its firmware, always queued and handled first; from anyone else,
-        # bounded. A flood from elsewhere then cannot push the ground station's setpoints out.
+        # What has been read from the sockets (message_routing): from each vehicle's ground station (the
+        # address its telemetry goes to) and its firmware, always queued and handled first; from anyone
+        # else, bounded. A flood from elsewhere then cannot push the ground station's setpoints out.
         self._inbox_trusted: queue.SimpleQueue = queue.SimpleQueue()
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
