@@ -62,6 +62,19 @@ def new_encoder(system_id: int, component_id: int) -> mavlink.MAVLink:
     return mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
 
 
+def pack_next(message, encoder: mavlink.MAVLink) -> bytes:
+    """``message`` as the next packet of ``encoder``'s link: packed with its sequence number, which
+    then advances. pymavlink advances it only in ``MAVLink.send``, not in ``MAVLink_message.pack``,
+    so packets packed alone all carried sequence 0, and a receiver that counts its losses from the
+    sequence (the MAVLink C library's ``mavlink_parse_char``, PX4's and MAVProxy's link statistics)
+    counted 255 lost before each one."""
+    data = message.pack(encoder)
+    encoder.seq = (encoder.seq + 1) % 256
+    encoder.total_packets_sent += 1
+    encoder.total_bytes_sent += len(data)
+    return data
+
+
 @dataclass
 class ReceivedMessage:
     """A decoded message, where it came from and when it arrived (monotonic ns)."""
@@ -111,7 +124,7 @@ class MavlinkTransport:
         """``message`` as this connection sends it (signed, when signing is on)."""
         if self.signing is not None:
             self.signing.before_send(self.encoder)
-        return message.pack(self.encoder)
+        return pack_next(message, self.encoder)
 
     def send(self, message, address=None) -> bytes:
         return self.send_raw(self.pack(message), address)

@@ -273,6 +273,22 @@ def test_a_udp_port_already_bound_is_refused_by_name():
         first.sock.close()
 
 
+def test_each_packet_sent_carries_the_next_sequence_number_of_its_link():
+    """MAVLink's sequence number counts a link's packets mod 256 (a receiver counts its losses from it);
+    pymavlink's ``MAVLink_message.pack`` alone does not advance it."""
+    from protocol.mavlink_link import UdpEndpoint, gcs_heartbeat, new_parser
+
+    sender, receiver = UdpEndpoint(("127.0.0.1", 0), 7, 1), UdpEndpoint(("127.0.0.1", 0), 8, 1)
+    try:
+        packets = [sender.send(gcs_heartbeat(), receiver.address) for _ in range(300)]
+        parser = new_parser()
+        assert [parser.decode(bytearray(p)).get_seq() for p in packets] == [*range(256), *range(44)]
+        assert sender.encoder.total_packets_sent == 300
+    finally:
+        sender.close()
+        receiver.close()
+
+
 def test_waiting_datagrams_takes_what_is_waiting_up_to_the_limit_and_ends_on_errors():
     import socket
 

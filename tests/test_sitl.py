@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -90,10 +91,23 @@ def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
     log = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
     seen = {}
     stamps = []
+    sequence_steps = {}  # sender -> Counter of the steps between its packets' sequence numbers (mod 256)
+    last_seq = {}
     while (msg := log.recv_match()) is not None:
         seen.setdefault((msg.get_srcSystem(), msg.get_type()), 0)
         seen[(msg.get_srcSystem(), msg.get_type())] += 1
         stamps.append(msg._timestamp)
+        sender = (msg.get_srcSystem(), msg.get_srcComponent())
+        if sender in last_seq:
+            step = (msg.get_seq() - last_seq[sender]) % 256
+            sequence_steps.setdefault(sender, Counter())[step] += 1
+        last_seq[sender] = msg.get_seq()
+    # Every sender numbers its packets 0, 1, ... 255, 0, ... (a step other than 1 is a packet lost, as a
+    # receiver counts it; none is lost on loopback in lockstep but perhaps one sent before the other
+    # side was up). Each vehicle is its own link; the ground controller's one socket is one link.
+    assert set(sequence_steps) == {(1, 1), (2, 1), (3, 1), (255, 190)}
+    for sender, steps in sequence_steps.items():
+        assert steps[1] > 1000 and sum(steps.values()) - steps[1] <= 2, (sender, steps.most_common(4))
     for vid in (1, 2, 3):
         assert seen.get((vid, "ATTITUDE_QUATERNION"), 0) > 1000
         assert seen.get((vid, "HEARTBEAT"), 0) >= 10

@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from protocol.mavlink_link import PortInUseError, mavlink
+from protocol.mavlink_link import PortInUseError, mavlink, pack_next
 
 SIMULATOR_PORT = 4560  # + instance (px4-rc.mavlinksim)
 HOME_LAT_DEG, HOME_LON_DEG, HOME_ALT_M = 47.397742, 8.545594, 488.0
@@ -96,9 +96,9 @@ class SimulatorLink:
         mag = R.T @ MAG_NED_GAUSS + MAG_NOISE_GAUSS * noise[6:9]
         pressure = isa_pressure_hpa(altitude) + BARO_NOISE_HPA * noise[9]
         temperature = 15.0 - 0.0065 * altitude
-        data = mavlink.MAVLink_hil_sensor_message(
+        data = pack_next(mavlink.MAVLink_hil_sensor_message(
             time_usec, *map(float, accel), *map(float, rates), *map(float, mag),
-            pressure, 0.0, altitude, temperature, SENSOR_FIELDS, 0).pack(self.encoder)
+            pressure, 0.0, altitude, temperature, SENSOR_FIELDS, 0), self.encoder)
         if with_gps:
             data += self._gps(time_usec, position, velocity, altitude)
         self.conn.sendall(data)
@@ -111,10 +111,10 @@ class SimulatorLink:
         vn, ve, vd = (float(v) for v in velocity)
         ground = math.hypot(vn, ve)
         cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) if ground > 0.05 else 65535
-        return mavlink.MAVLink_hil_gps_message(
+        return pack_next(mavlink.MAVLink_hil_gps_message(
             time_usec, 3, int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(altitude * 1000)), 30, 40,
             int(round(ground * 100)), int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), cog, 12,
-            0).pack(self.encoder)
+            0), self.encoder)
 
     def receive(self, timeout_s: float) -> bool:
         """The next HIL_ACTUATOR_CONTROLS, waiting up to ``timeout_s`` for it (0: only what has come);
