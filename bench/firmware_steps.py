@@ -59,6 +59,7 @@ class Client:
         self.acks = {}
         self.texts = []
         self.heartbeat = None
+        self.sys_status = None  # the newest SYS_STATUS
         self._next_heartbeat = 0.0
 
     @property
@@ -87,6 +88,8 @@ class Client:
                 self.texts.append(msg.text)
             elif kind == "HEARTBEAT" and msg.type != mavlink.MAV_TYPE_GCS:
                 self.heartbeat = msg
+            elif kind == "SYS_STATUS":
+                self.sys_status = msg
 
     def command(self, command: int, *params: float, wait_s: float = 2.0) -> int | None:
         self.acks.pop(command, None)

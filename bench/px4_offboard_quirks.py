@@ -74,7 +74,7 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
     env = {"PX4_SYS_AUTOSTART": "10040", "PX4_SIM_MODEL": "sihsim_quadx", "PX4_SIMULATOR": "sihsim"}
     proc = start_px4(px4_dir, workdir, 0, env, subprocess.DEVNULL)
     client = Client(target_system=1)
-    roll_t, roll, modes, texts = [], [], [], []
+    roll_t, roll, modes, texts, health = [], [], [], [], []
     deadline = time.monotonic() + timeout_s
     try:
         while client.address is None:
@@ -84,6 +84,7 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
                 raise RuntimeError("no MAVLink from px4")
             time.sleep(0.1)
         client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 5000)
+        client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_SYS_STATUS, 200000)
         while True:
             client.setpoint(LEVEL, 0.0)
             if client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0, wait_s=0.2) == 0 and \
@@ -107,6 +108,8 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
                 modes.append((t, client.heartbeat.custom_mode))
             while client.texts:
                 texts.append((t, client.texts.pop(0)))
+            if client.sys_status is not None and (not health or health[-1][1] != _health(client.sys_status)):
+                health.append((t, _health(client.sys_status)))
             roll_t.append(t)
             roll.append(client.attitude[1])
             if now >= next_send:
@@ -128,7 +131,25 @@ def firmware_quirks(px4_dir: Path = PX4_DIR, timeout_s: float = 180.0) -> dict:
             # what the firmware said around the loss (its failsafe names the action it took), and the
             # HEARTBEAT modes seen then: for a run whose loss did not go as the others did
             "texts_in_loss": [(round(t, 3), text) for t, text in texts if STREAM_STOP_S - 1.0 <= t <= STREAM_RESUME_S + 1.0],
-            "modes_in_loss": [(round(t, 3), f"{m:#x}") for t, m in modes if STREAM_STOP_S - 1.0 <= t <= STREAM_RESUME_S + 1.0]}
+            "modes_in_loss": [(round(t, 3), f"{m:#x}") for t, m in modes if STREAM_STOP_S - 1.0 <= t <= STREAM_RESUME_S + 1.0],
+            # what decides which mode the loss takes (see _health): its changes over the whole flight
+            "health": [(round(t, 3), h) for t, h in health]}
+
+
+# SYS_STATUS bits PX4 fills from its health report (``streams/SYS_STATUS.hpp``, ``fillOutComponent``):
+# the remote control (present once a valid manual_control_setpoint arrived within COM_RC_LOSS_T,
+# ``RcAndDataLinkChecks::checkAndReport``) and the local position estimate. With no manual control,
+# ``Failsafe::checkModeFallback`` replaces the offboard loss's Position by NAV_RCL_ACT (Return); with
+# manual control present it keeps Position, and falls to Altitude where the position cannot be flown.
+_HEALTH_BITS = {"rc": mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER, "position": mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL}
+
+
+def _health(msg) -> str:
+    """The bits of _HEALTH_BITS as 'name:present,enabled,healthy', 0 or 1 each."""
+    def bits(mask):
+        return ",".join(str(int(bool(field & mask))) for field in (msg.onboard_control_sensors_present,
+                        msg.onboard_control_sensors_enabled, msg.onboard_control_sensors_health))
+    return " ".join(f"{name}:{bits(mask)}" for name, mask in _HEALTH_BITS.items())
 
 
 def profile_quirks() -> dict:

@@ -57,10 +57,13 @@ def test_px4_offboard_quirks_are_the_firmwares():
     assert abs(firmware["type_mask_7"]["mean_deg"]) < 0.5 and abs(profile["type_mask_7"]["mean_deg"]) < 0.5
     # The loss: to Return ("Failsafe activated") about COM_OF_LOSS_T after the last setpoint. (In one
     # CI run, the second of five at 86baf85 on 2026-12-24, the firmware took Altitude, 0x20000,
-    # instead, leaving OFFBOARD 1.4 s after the last setpoint; why is not known yet: the firmware's
-    # own words and modes around the loss are in the message, for the next time.) ...
+    # instead, leaving OFFBOARD 1.4 s after the last setpoint; why is not known yet. PX4 takes
+    # Altitude there only with a manual-control input present and the position not flyable
+    # (Failsafe::checkModeFallback), so the message holds the firmware's own words, its modes and
+    # its SYS_STATUS remote-control and position bits, for the next time.) ...
+    assert firmware["health"], "no SYS_STATUS from the firmware: the loss could not be explained"
     assert profile["mode_in_loss"] == firmware["mode_in_loss"] != OFFBOARD_MODE, (
-        firmware["modes_in_loss"], firmware["texts_in_loss"])
+        firmware["modes_in_loss"], firmware["texts_in_loss"], firmware["health"])
     assert abs(profile["offboard_left_after_s"] - firmware["failsafe_text_after_s"]) < 0.2
     # ... and back to OFFBOARD by itself when setpoints come again (the firmware's HEARTBEAT, once a
     # second, bounds when; the profile must be back by then).
