@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from . import mavlink_frames
 from .geometry import quaternion_to_rotation
 
 # ArduPilot Copter custom modes used here (ArduCopter/mode.h).
@@ -68,7 +69,7 @@ def pack_next(message, encoder: mavlink.MAVLink) -> bytes:
     so packets packed alone all carried sequence 0, and a receiver that counts its losses from the
     sequence (the MAVLink C library's ``mavlink_parse_char``, PX4's and MAVProxy's link statistics)
     counted 255 lost before each one."""
-    data = message.pack(encoder)
+    data = mavlink_frames.pack(message, encoder) or message.pack(encoder)
     encoder.seq = (encoder.seq + 1) % 256
     encoder.total_packets_sent += 1
     encoder.total_bytes_sent += len(data)
@@ -231,13 +232,17 @@ def decode_datagram(parser: mavlink.MAVLink, counters: EndpointCounters, tlog: "
     """Decode one datagram on its own (the parser's buffer emptied first); a datagram without a valid
     packet is counted in ``counters.bad_datagrams`` and yields nothing."""
     counters.datagrams += 1
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    try:
-        decoded = parser.parse_buffer(data) or []
-    except Exception:  # pymavlink raises on some malformed input even in robust mode
-        decoded = []
-    good = [m for m in decoded if m.get_type() != "BAD_DATA"]
+    message = mavlink_frames.decode(data)  # the common case, one plain frame, without the byte parser
+    if message is not None:
+        good = [message]
+    else:
+        parser.buf = bytearray()
+        parser.buf_index = 0
+        try:
+            decoded = parser.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed input even in robust mode
+            decoded = []
+        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
     if not good:
         counters.bad_datagrams += 1
         return []
