@@ -328,11 +328,11 @@ class VehicleLinks:
         elif kind == "LOCAL_POSITION_NED":
             if (arrival_ms := self._in_order(v, msg, v.position_boot_ms, rx.arrival_ns)) is None:
                 return
-            position, velocity = np.array([msg.x, msg.y, msg.z]), np.array([msg.vx, msg.vy, msg.vz])
-            if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
+            values = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
+            if not all(map(math.isfinite, values)):  # (on the floats: numpy's isfinite and all cost 6 us a message)
                 v.stale_samples += 1  # NaN or inf: not a position
                 return
-            v.position, v.velocity = position, velocity
+            v.position, v.velocity = np.array(values[:3]), np.array(values[3:])
             v.position_boot_ms = int(msg.time_boot_ms)
             v.position_arrival_ms = arrival_ms
         elif kind == "TIMESYNC":
