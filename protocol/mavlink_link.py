@@ -67,8 +67,10 @@ def pack_next(message, encoder: mavlink.MAVLink) -> bytes:
     """``message`` as the next packet of ``encoder``'s link: packed with its sequence number, which
     then advances. pymavlink advances it only in ``MAVLink.send``, not in ``MAVLink_message.pack``,
     so packets packed alone all carried sequence 0, and a receiver that counts its losses from the
-    sequence (the MAVLink C library's ``mavlink_parse_char``, PX4's and MAVProxy's link statistics)
-    counted 255 lost before each one."""
+    sequence counted 254-255 lost before each one: PX4 (``MavlinkReceiver::update_rx_stats``, its
+    receive statistics) and pymavlink's ``mavfile.post_message`` (``mav_loss``, which
+    MAVProxy's ``link`` shows). (The MAVLink C library's ``mavlink_parse_char`` has that count
+    commented out.)"""
     data = mavlink_frames.pack(message, encoder) or message.pack(encoder)
     encoder.seq = (encoder.seq + 1) % 256
     encoder.total_packets_sent += 1
