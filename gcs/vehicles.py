@@ -480,7 +480,7 @@ class VehicleLinks:
         address = self.vehicles[system_id].address
         message = mavlink.MAVLink_setup_signing_message(system_id, AUTOPILOT_COMPONENT_ID, list(self.signing.key),
                                                         self.signing.newest())
-        transport.send_raw(transport.pack(message), address, record=False)
+        transport.send_raw(transport.pack(message, address), address, record=False)
 
     def _arrival_ms(self, arrival_ns: int) -> int:
         """The reference time of an arrival: a sample's time for a vehicle whose clock is not mapped
@@ -677,16 +677,19 @@ class VehicleLinks:
         quaternions = rotation_to_quaternion(attitude)
         # All packed first, then sent back to back: the last vehicle's setpoint is not held up by
         # the packing of the others' (each send also wakes the receiver, which takes a while here).
-        # Each is packed by its own connection's encoder (MAVLink sequence numbers are per link).
-        packets = [self._route[vid].transport.pack(attitude_target(
-                       self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i], throttle[i],
-                       0 if type_masks is None else type_masks[i]))
-                   for i, vid in enumerate(system_ids)]
-        for vid, data in zip(system_ids, packets):
+        # Each is packed by its own connection's encoder, in the sequence of what goes to that vehicle
+        # (MAVLink sequence numbers are per link); one not heard from yet on a shared socket has no
+        # address to go to.
+        packets = []
+        for i, vid in enumerate(system_ids):
             transport, address = self._route[vid].transport, self.vehicles[vid].address
             if transport.learns_peers and address is None:
                 transport.counters.send_errors += 1
                 continue
+            packets.append((transport, address, transport.pack(attitude_target(
+                self._boot_ms(vid, state_time_ms), vid, quaternions[i], body_rate[i], throttle[i],
+                0 if type_masks is None else type_masks[i]), address)))
+        for transport, address, data in packets:
             transport.send_raw(data, address)
         self.setpoints_sent += len(system_ids)
 

@@ -123,14 +123,14 @@ class MavlinkTransport:
         signing.sign_with(self.encoder, link_id)
         self.signing = signing
 
-    def pack(self, message) -> bytes:
-        """``message`` as this connection sends it (signed, when signing is on)."""
+    def pack(self, message, address=None) -> bytes:
+        """``message`` as this connection sends it to ``address`` (signed, when signing is on)."""
         if self.signing is not None:
             self.signing.before_send(self.encoder)
         return pack_next(message, self.encoder)
 
     def send(self, message, address=None) -> bytes:
-        return self.send_raw(self.pack(message), address)
+        return self.send_raw(self.pack(message, address), address)
 
     def send_raw(self, data: bytes, address=None, record: bool = True) -> bytes:
         """Send an already packed message; ``record=False`` keeps it out of the tlog (a signing key)."""
@@ -161,6 +161,7 @@ class UdpEndpoint(MavlinkTransport):
                                  "(another ground station or vehicle on that port?)") from exc
         self.sock.setblocking(False)
         self.encoder = new_encoder(system_id, component_id)
+        self._peer_sequences: dict = {}  # address -> the next sequence number of what goes there
         self._parser = new_parser()
         self.counters = EndpointCounters()
         self.tlog = tlog
@@ -168,6 +169,20 @@ class UdpEndpoint(MavlinkTransport):
     @property
     def address(self) -> tuple[str, int]:
         return self.sock.getsockname()
+
+    def pack(self, message, address=None) -> bytes:
+        """As :meth:`MavlinkTransport.pack`, numbered in the sequence of what this socket sends to
+        ``address``: one socket serving several vehicles, each sent only its own packets, is to each
+        of them a link of its own, whose losses it counts from the sequence of what reaches it (PX4's
+        ``MavlinkReceiver::update_rx_stats``, per sender). One sequence for all would step by about
+        the number of vehicles at each, a loss of all but one packet in n. Without an address (a
+        vehicle's own socket, which has one peer), the socket's one sequence."""
+        if address is None:
+            return super().pack(message)
+        self.encoder.seq = self._peer_sequences.get(address, 0)
+        data = super().pack(message)
+        self._peer_sequences[address] = self.encoder.seq
+        return data
 
     def fileno(self) -> int:
         return self.sock.fileno()

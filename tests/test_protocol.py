@@ -279,14 +279,21 @@ def test_each_packet_sent_carries_the_next_sequence_number_of_its_link():
     from protocol.mavlink_link import UdpEndpoint, gcs_heartbeat, new_parser
 
     sender, receiver = UdpEndpoint(("127.0.0.1", 0), 7, 1), UdpEndpoint(("127.0.0.1", 0), 8, 1)
+    second = UdpEndpoint(("127.0.0.1", 0), 9, 1)
     try:
         packets = [sender.send(gcs_heartbeat(), receiver.address) for _ in range(300)]
         parser = new_parser()
         assert [parser.decode(bytearray(p)).get_seq() for p in packets] == [*range(256), *range(44)]
         assert sender.encoder.total_packets_sent == 300
+        # One socket serving two peers is a link to each: each gets what is sent to it numbered in a
+        # sequence of its own (else each would count every other packet lost).
+        to_second = [sender.send(gcs_heartbeat(), second.address) for _ in range(3)]
+        to_receiver = sender.send(gcs_heartbeat(), receiver.address)
+        assert [parser.decode(bytearray(p)).get_seq() for p in to_second] == [0, 1, 2]
+        assert parser.decode(bytearray(to_receiver)).get_seq() == 44
     finally:
-        sender.close()
-        receiver.close()
+        for endpoint in (sender, receiver, second):
+            endpoint.close()
 
 
 def test_waiting_datagrams_takes_what_is_waiting_up_to_the_limit_and_ends_on_errors():

@@ -91,23 +91,33 @@ def test_tlog_parses_with_pymavlink_and_holds_both_directions(lockstep_demo):
     log = mavutil.mavlink_connection(str(out / "telemetry.tlog"))
     seen = {}
     stamps = []
-    sequence_steps = {}  # sender -> Counter of the steps between its packets' sequence numbers (mod 256)
+    # link -> Counter of the steps between its packets' sequence numbers (mod 256); a link is a vehicle,
+    # or the ground controller towards one vehicle (its one socket serves all three)
+    sequence_steps = {}
     last_seq = {}
     while (msg := log.recv_match()) is not None:
         seen.setdefault((msg.get_srcSystem(), msg.get_type()), 0)
         seen[(msg.get_srcSystem(), msg.get_type())] += 1
         stamps.append(msg._timestamp)
-        sender = (msg.get_srcSystem(), msg.get_srcComponent())
-        if sender in last_seq:
-            step = (msg.get_seq() - last_seq[sender]) % 256
-            sequence_steps.setdefault(sender, Counter())[step] += 1
-        last_seq[sender] = msg.get_seq()
-    # Every sender numbers its packets 0, 1, ... 255, 0, ... (a step other than 1 is a packet lost, as a
+        link = (msg.get_srcSystem(), msg.get_srcComponent())
+        if msg.get_srcSystem() == 255:
+            if msg.get_type() != "SET_ATTITUDE_TARGET":
+                continue  # a heartbeat names no vehicle: the setpoints' steps are checked, one per other packet allowed
+            link = (255, msg.target_system)
+        if link in last_seq:
+            step = (msg.get_seq() - last_seq[link]) % 256
+            sequence_steps.setdefault(link, Counter())[step] += 1
+        last_seq[link] = msg.get_seq()
+    # Every link numbers its packets 0, 1, ... 255, 0, ... (a step other than 1 is a packet lost, as a
     # receiver counts it; none is lost on loopback in lockstep but perhaps one sent before the other
-    # side was up). Each vehicle is its own link; the ground controller's one socket is one link.
-    assert set(sequence_steps) == {(1, 1), (2, 1), (3, 1), (255, 190)}
-    for sender, steps in sequence_steps.items():
-        assert steps[1] > 1000 and sum(steps.values()) - steps[1] <= 2, (sender, steps.most_common(4))
+    # side was up). Each vehicle gets the ground controller's packets to it in a sequence of their own:
+    # one sequence for all three would step by 3 at each.
+    assert set(sequence_steps) == {(1, 1), (2, 1), (3, 1), (255, 1), (255, 2), (255, 3)}
+    for link, steps in sequence_steps.items():
+        others = sum(steps.values()) - steps[1]
+        allowed = 2 if link[0] != 255 else sum(k for (sender, kind), k in seen.items()
+                                                 if sender == 255 and kind != "SET_ATTITUDE_TARGET")
+        assert steps[1] > 1000 and others <= allowed, (link, steps.most_common(4))
     for vid in (1, 2, 3):
         assert seen.get((vid, "ATTITUDE_QUATERNION"), 0) > 1000
         assert seen.get((vid, "HEARTBEAT"), 0) >= 10
