@@ -73,7 +73,9 @@ _LAYOUTS = _layouts()
 def pack(message, encoder: mavlink.MAVLink) -> bytes | None:
     """``message`` as ``encoder`` would pack it, unsigned (``MAVLink_message._pack``), with the
     encoder's sequence number; None for a message this module leaves to pymavlink, or where the
-    encoder signs. The sequence number is not advanced (pymavlink's ``pack`` does not either)."""
+    encoder signs. The sequence number is not advanced (pymavlink's ``pack`` does not either), and
+    the message object is left as it was built (pymavlink's also keeps the frame on it, which
+    nothing here reads)."""
     layout = _LAYOUTS.get(message.get_msgId())  # not message.id: a field of some (RAW_IMU's IMU id)
     if layout is None or encoder.signing.sign_outgoing:
         return None

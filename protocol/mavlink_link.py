@@ -249,17 +249,16 @@ def decode_datagram(parser: mavlink.MAVLink, counters: EndpointCounters, tlog: "
     """Decode one datagram on its own (the parser's buffer emptied first); a datagram without a valid
     packet is counted in ``counters.bad_datagrams`` and yields nothing."""
     counters.datagrams += 1
-    message = mavlink_frames.decode(data)  # the common case, one plain frame, without the byte parser
-    if message is not None:
-        good = [message]
-    else:
-        parser.buf = bytearray()
-        parser.buf_index = 0
-        try:
-            decoded = parser.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed input even in robust mode
-            decoded = []
-        good = [m for m in decoded if m.get_type() != "BAD_DATA"]
+    try:
+        message = mavlink_frames.decode(data)  # the common case, one plain frame, without the byte parser
+        if message is not None:
+            good = [message]
+        else:
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            good = [m for m in parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+    except Exception:  # pymavlink raises on some malformed input even in robust mode
+        good = []
     if not good:
         counters.bad_datagrams += 1
         return []
