@@ -2,12 +2,12 @@
 message objects as pymavlink's, at a fraction of its cost.
 
 Every control period carries, per vehicle, an ATTITUDE_QUATERNION and a LOCAL_POSITION_NED one way
-and a SET_ATTITUDE_TARGET the other. pymavlink spends about 7 us packing one and 17 us parsing one
+and a SET_ATTITUDE_TARGET the other. pymavlink spends about 3 us packing one and 5-8 us parsing one
 (``MAVLink_message._pack``: a header object, a float conversion of the protocol version per call, a
 byte loop to strip the payload's trailing zeros; ``MAVLink.parse_buffer``: the byte-stream parser's
-state machine around ``MAVLink.decode``), which at 24 vehicles is most of a lockstep tick
-(docs/performance.md, "Where a lockstep tick's wall time went"). The frame itself is one struct
-layout, the CRC one ``x25crc`` call.
+state machine around ``MAVLink.decode``): at 24 vehicles about 0.7 ms of a lockstep tick of 5-6 ms
+between the two processes (docs/performance.md, "The MAVLink codec"). The frame itself is one
+struct layout, the CRC one ``x25crc`` call.
 
 What is done here is what pymavlink's generated code does (``MAVLink_message._pack``,
 ``MAVLink.decode`` of ``pymavlink.dialects.v20.ardupilotmega``), from each message class's own
