@@ -44,9 +44,12 @@ class GroundStation:
         self.config = config
         s = config.system
         self.tlog = TlogWriter(config.tlog_path) if config.tlog_path else None
+        # Not waiting for the plant to be connected: `gcs demo` starts its plant after this (pointed
+        # at our socket), and open() would wait out Zenoh's 500 ms for it every flight. Nothing here
+        # needs the connection before the plant's liveliness tokens show it (wait_for_everything).
         self.session = zenoh_link.open_session(
             zenoh_link.session_config(list(config.zenoh_listen), list(config.zenoh_connect), config.zenoh_config_file,
-                                      config.zenoh_mode), ", ".join(config.zenoh_connect))
+                                      config.zenoh_mode, wait_for_peers=False), ", ".join(config.zenoh_connect))
         try:
             self.inputs = zenoh_link.PlantStateSubscriber(self.session, config.zenoh_prefix, s.n)
             self.claim = VehicleClaim(self.session, config.zenoh_prefix, s.vehicle_ids)

@@ -198,7 +198,7 @@ class RouterUnreachable(ConnectionError):
 
 
 def session_config(listen: list[str] | None = None, connect: list[str] | None = None, config_file: str | Path | None = None,
-                   mode: str = "peer"):
+                   mode: str = "peer", wait_for_peers: bool = True):
     """A Zenoh config: a JSON5 file if given, else ``mode`` without multicast scouting.
 
     Peer mode (the default): the plant listens (default ``tcp/127.0.0.1:7447``) and the ground
@@ -207,6 +207,12 @@ def session_config(listen: list[str] | None = None, connect: list[str] | None = 
     (README "Deployment"). A connect endpoint not yet there, or lost (a router restarted), is
     retried every 50 ms to 0.5 s (``CONNECT_RETRY``); a client waits up to
     ``CLIENT_CONNECT_TIMEOUT_MS`` for its router when opened.
+
+    ``wait_for_peers=False`` (peer mode): ``zenoh.open`` returns without waiting for its connect
+    endpoints. Otherwise it waits until they are connected or ``scouting/delay`` (500 ms) has passed
+    (``open/return_conditions/connect_scouted``, true by default: zenoh's ``Runtime::start_peer``,
+    ``zenoh/src/net/runtime/orchestrator.rs``), which is the whole 500 ms for a peer not listening
+    yet. For a session whose every use waits for the other side's liveliness tokens anyway.
     """
     import zenoh
 
@@ -223,6 +229,8 @@ def session_config(listen: list[str] | None = None, connect: list[str] | None = 
         doc["connect"] = {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)}
         if mode == "client":
             doc["connect"]["timeout_ms"] = CLIENT_CONNECT_TIMEOUT_MS
+        elif not wait_for_peers:
+            doc["open"] = {"return_conditions": {"connect_scouted": False}}
     return zenoh.Config.from_json5(json.dumps(doc))
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
-
 
 from protocol.mavlink_link import DEFAULT_GCS_PORT, PortInUseError
 from protocol.mavlink_signing import KEY_ENV, SigningKeyError, load_key
@@ -163,5 +163,21 @@ def main(argv=None) -> int:
         return 1
 
 
+def entry() -> None:
+    """The ``sitl-plant`` command: :func:`main`, then out without the interpreter's teardown.
+
+    By the time :func:`main` returns the plant has closed its sockets, its Zenoh session and its
+    firmware instances and written its stats (``PlantServer.run``). Python's own teardown after
+    that, with the compiled kernels loaded (numba, llvmlite), took 0.37-0.45 s here, and a ground
+    controller that started the plant waits for it to exit (``gcs.demo.stop_plant``): every flight.
+    Every thread of the plant is a daemon, so none is cut short that a normal exit would join.
+    """
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()

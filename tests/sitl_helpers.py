@@ -130,7 +130,8 @@ def plant_command(gcs: str, stats: Path, *args: str, n: int = 3) -> list[str]:
 
 def _wait_until_ready(plant: Plant) -> None:
     """Until the plant's ``alive`` token is up; fails at once, with its log, if it exits first."""
-    with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
+    # Not waiting for the connection on open (the plant is still starting): the token is waited for below.
+    with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint], wait_for_peers=False)) as session:
         presence = zenoh_link.PlantPresence(session, zenoh_link.DEFAULT_PREFIX)
         deadline = time.monotonic() + PLANT_STARTUP_TIMEOUT_S
         try:
