@@ -66,7 +66,7 @@ class FlyConfig:
 @dataclass
 class FlightResult:
     log: FlightLog
-    outcome: str                   # "landed", "crashed", "interrupted", "timeout"
+    outcome: str                   # "landed", "crashed", "interrupted", "timeout", "held" (gcs.lost_vehicles)
     setpoints_sent: int
     cycles: int
     missed_samples: int            # payload samples (by sequence number) never processed

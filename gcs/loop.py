@@ -92,13 +92,15 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         self.last_cycle_ms = -1
         self.counts = dict(missed=0, saturated=0, slack=0, control_errors=0, cycles=0, fallback_cycles=0,
                            dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0, forced_disarms=0,
-                           zenoh_presence_losses=0)
+                           zenoh_presence_losses=0, hold_commands=0)
         self.compute, self.input_wait, self.timeline = [], [], []
         self.ahead = None  # (reference time, reference, feed-forward, trajectory) prepared for the next tick
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
         self.in_gap = False  # the last cycle had no payload sample
         self.next_progress = 0.0
         self.lost: set[int] = set()  # vehicle ids lost for good this flight
+        self.autopilot_hold: list[int] = []  # vehicles handed to their autopilots' own hold (gcs.lost_vehicles)
+        self.hold_commanded_at: dict[int, float] = {}  # flight time of each one's last mode command
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
         self.waiting_over_stand = False
@@ -211,7 +213,17 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             ages = self.health.update(times, t, now=now)
             self._watch_presence(t)
             self._check_lost(t, ages)
-            if self._end_sequence(t):
+            if self.autopilot_hold:
+                # Their autopilots hold them; nothing brings the payload back to its stand or lands it.
+                # The flight ends when it would have (or on Ctrl-C), nobody disarmed.
+                self._keep_handing_to_hold(t)
+                if self.return_requested or t >= self.config.duration_s + self.config.return_s + self.config.hold_s:
+                    held = {str(vid): self.autopilots[vid].in_hold(self.links.vehicles[vid]) for vid in self.autopilot_hold}
+                    self.lost_events[-1].update(in_hold_at_end=held, hold_commands=self.counts["hold_commands"])
+                    self._say(t, f"flight ended with vehicles {self.autopilot_hold} in their autopilots' hold "
+                                 f"(HEARTBEAT shows it: {held}); they are still armed and flying", error=True)
+                    return "held"
+            elif self._end_sequence(t):
                 continue
             self._cycle(t, state_ms, payload, link_sample, ages, phase)
 

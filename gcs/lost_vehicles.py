@@ -1,16 +1,18 @@
 """Vehicles lost for good in flight: declared after ``lost_after_s`` of silence, rank(P) over the
-vehicles left checked and reported, the payload brought smoothly to rest and held.
+vehicles left checked and reported, and the payload held: by the vehicles' own autopilots where
+each has a hold mode (PX4's Hold), else brought smoothly to rest by the payload law and held.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system``, ``ids``,
-``ctrl`` (replaced by the degraded controller), ``estimate``, ``trajectory`` (replaced by the hold),
-``ending``, ``period``, ``lost``, ``lost_events``, ``back_reported`` and ``_say``. README
-"Faults" says what it can and cannot hold (it holds only on the ``ideal`` profile).
+``autopilots``, ``links``, ``ctrl`` (replaced by the degraded controller), ``estimate``,
+``trajectory`` (replaced by the hold), ``ending``, ``period``, ``lost``, ``lost_events``,
+``back_reported``, ``autopilot_hold`` and ``_say``. README "Faults" says what it can and cannot hold.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from protocol.mavlink_link import mavlink
 from protocol.state import SystemState
 from protocol.system import allocation_rank
 
@@ -20,6 +22,9 @@ from .trajectory import ReturnToRest, Then
 # link from the payload's position error: the closed loop s³ + k_v s² + k_x s + k_i (k_x = k_v = 4)
 # is stable below k_i = 16; 1 corrects in a few seconds without exciting the lost link's swing.
 LOST_LINK_INTEGRAL_GAIN = 1.0
+# A vehicle handed to its autopilot's hold whose HEARTBEAT does not show it yet gets the command again
+# this often (flight time): as the set-up resends its commands (gcs.vehicles, every 0.5 s).
+HOLD_COMMAND_RESEND_S = 0.5
 
 
 class LostVehicleHold:
@@ -52,10 +57,45 @@ class LostVehicleHold:
         # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None  # prepared with the old allocation
-        action = "none (already returning to the stand)" if self.ending else self._hold(t)
+        if self._hand_to_autopilot_hold(t, remaining):
+            action = (f"vehicles {remaining} handed to their autopilots' hold ({self.autopilots[remaining[0]].name} "
+                      "Hold, AUTO.LOITER): each holds its position and the payload hangs between them; no return "
+                      "to the stand and no disarm (land them from the autopilots)")
+        else:
+            action = "none (already returning to the stand)" if self.ending else self._hold(t)
         self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
                      f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
         self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))
+
+    def _hand_to_autopilot_hold(self, t: float, remaining: list[int]) -> bool:
+        """Where every vehicle left has a hold mode of its own (PX4's Hold), command it and say so.
+
+        With a PX4 lost, its failsafe (Hold, COM_OBL_RC_ACT 5) holds it where it stopped: an anchor on
+        the payload. The two-vehicle payload law (rank(P) 5, the lost link's force taken as given)
+        went unstable on PX4's attitude loop within 2-6 s in every variant tried (docs/
+        ground_controller_on_autopilots.md, G9), and no hold of the ground controller's own could
+        bring the payload anywhere but under the anchor. The vehicles' own position controllers,
+        all in the same Hold, held it in every trial. The setpoint stream goes on (PX4 flies it only
+        in OFFBOARD; in lockstep the plant's clock counts on it); the flight then ends "held"."""
+        if not remaining or any(getattr(self.autopilots.get(v), "hold_mode", None) is None for v in remaining):
+            return False
+        self.autopilot_hold = list(remaining)
+        self._keep_handing_to_hold(t)
+        return True
+
+    def _keep_handing_to_hold(self, t: float) -> None:
+        """The mode command again, every HOLD_COMMAND_RESEND_S of flight time, to each vehicle whose
+        HEARTBEAT does not show the hold yet: on a lossy link one command may not arrive, and a vehicle
+        left in OFFBOARD would fly the degraded law's setpoints."""
+        for vid in self.autopilot_hold:
+            autopilot = self.autopilots[vid]
+            if autopilot.in_hold(self.links.vehicles[vid]):
+                continue
+            if t - self.hold_commanded_at.get(vid, float("-inf")) >= HOLD_COMMAND_RESEND_S:
+                self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                        *autopilot.hold_mode)
+                self.hold_commanded_at[vid] = t
+                self.counts["hold_commands"] += 1
 
     def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:
         """Integral action on the payload position, spent on the lost links' assumed forces (payload frame).

@@ -551,6 +551,10 @@ class VehicleLinks:
                 time.sleep(0.002)
         raise VehicleError(f"vehicle {system_id}: no COMMAND_ACK for command {command} after {retries + 1} tries")
 
+    def send_command(self, system_id: int, command: int, *params: float) -> None:
+        """COMMAND_LONG once, not waited for (in flight): its COMMAND_ACK is recorded in ``acks`` as any."""
+        self._send(system_id, command_long(system_id, command, *params))
+
     def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = COMMAND_TIMEOUT_S,
                     retries: int = COMMAND_RETRIES) -> None:
         """:meth:`command_each`, and VehicleError naming the first vehicle that refused."""

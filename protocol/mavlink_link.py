@@ -31,6 +31,8 @@ GUIDED_NOGPS = COPTER_MODES["GUIDED_NOGPS"]
 # custom_mode is main << 16 | sub << 24, and DO_SET_MODE takes (custom flag, main, sub).
 PX4_MAIN_MODES = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
 PX4_OFFBOARD = PX4_MAIN_MODES["OFFBOARD"]
+PX4_AUTO = PX4_MAIN_MODES["AUTO"]
+PX4_AUTO_LOITER = 3  # PX4_CUSTOM_SUB_MODE_AUTO_LOITER: Hold, as the commander names it
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -40,6 +42,10 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
 
 def px4_main_mode(custom_mode: int) -> int:
     return (int(custom_mode) >> 16) & 0xFF
+
+
+def px4_sub_mode(custom_mode: int) -> int:
+    return (int(custom_mode) >> 24) & 0xFF
 
 # SET_ATTITUDE_TARGET type_mask bits.
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4

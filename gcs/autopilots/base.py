@@ -38,6 +38,14 @@ class Autopilot:
     # Seconds per body axis by which the attitude sent leads the one commanded, rotated ahead by the
     # commanded body rate (see gcs.autopilots.px4): for an autopilot that reads no rate feed-forward.
     attitude_lead_s: tuple = (0.0, 0.0, 0.0)
+    # The DO_SET_MODE parameters of a mode in which the autopilot holds its position on its own, to
+    # which the ground controller hands a vehicle when the payload law can no longer fly the rest
+    # (gcs.lost_vehicles); None where there is none the ground controller can count on.
+    hold_mode = None  # a class attribute, not a field: each autopilot's own
+
+    def in_hold(self, v: VehicleTelemetry) -> bool:
+        """The vehicle's HEARTBEAT shows :attr:`hold_mode`."""
+        return False
 
     def configure(self, links: VehicleLinks, vid: int) -> None:
         """Read, set and verify the parameters the flight depends on; VehicleError if one cannot be."""

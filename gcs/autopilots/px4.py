@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import logging
 
-from protocol.mavlink_link import ALL_RATES, PX4_OFFBOARD, px4_main_mode
+from protocol.mavlink_link import ALL_RATES, PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, px4_main_mode, px4_sub_mode
 
 from ..vehicles import VehicleLinks, VehicleTelemetry
 from .base import Autopilot, ModeChange
@@ -52,6 +52,14 @@ class PX4(Autopilot):
     name = "PX4"
     type_mask = ALL_RATES
     stream_before_arming = True
+    # Hold (AUTO.LOITER): what a lost PX4's offboard failsafe flies (COM_OBL_RC_ACT 5, set above), and
+    # what the others are handed to when one is lost. Taken by a mode command, it is the user's
+    # intention, so setpoints that go on arriving do not bring the vehicle back to OFFBOARD (they are
+    # flown only in OFFBOARD: MavlinkReceiver::handle_message_set_attitude_target).
+    hold_mode = (PX4_AUTO, PX4_AUTO_LOITER)
+
+    def in_hold(self, v: VehicleTelemetry) -> bool:
+        return px4_main_mode(v.custom_mode) == PX4_AUTO and px4_sub_mode(v.custom_mode) == PX4_AUTO_LOITER
 
     def configure(self, links: VehicleLinks, vid: int) -> None:
         loss = links.read_param(vid, "COM_OF_LOSS_T")
