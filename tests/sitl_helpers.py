@@ -14,11 +14,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
-from gcs.demo import stop_plant
+from gcs.demo import DemoConfig, run_demo, stop_plant
+from gcs.metrics import FlightLog
 from gcs.vehicles import VehicleLinks
 from protocol import zenoh_link
+from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, px4_custom_mode
+from protocol.system import load_system
 
 # How long a plant may take to get ready: on a cold numba cache it compiles its kernels first
 # (about 20 s alone, 40 s beside another compiling process on 2 cores).
@@ -192,3 +196,28 @@ def tlog_stamps(tlog) -> tuple[dict, dict]:
         else:
             setpoints.setdefault(msg.target_system, []).append(msg.time_boot_ms)
     return telemetry, setpoints
+
+
+def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_within_m: float = 0.06) -> None:
+    """lee2014_px4, 14 s from the figure-eight's start, vehicle 2 silent from 4 s for 7 s and declared
+    lost at COM_OF_LOSS_T (1 s), when its failsafe takes it to Hold: the two left are handed to Hold as
+    well (gcs.lost_vehicles), all three hold the payload, and the flight ends "held", nobody disarmed,
+    with the payload within ``settled_within_m`` (each axis) over its last 4 s."""
+    summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=14.0,
+                                  lockstep=True, out=out, plots=False, record_mcap=False, progress=False,
+                                  plant_args=plant_args, impair="v2.blackout=4+7", initial_position=(0.0, 4.2, -0.5),
+                                  fly_options={"lost_after_s": 1.0}))
+    [lost] = summary["lost_vehicles"]
+    assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
+    assert "handed to their autopilots' hold (PX4 Hold" in lost["action"], lost
+    assert lost["in_hold_at_end"] == {"1": True, "3": True}, lost  # their HEARTBEATs show AUTO.LOITER
+    assert 2 <= lost["hold_commands"] <= 2 * 3, lost  # one each, resent while no HEARTBEAT showed Hold (1 Hz)
+    assert summary["outcome"] == "held", summary["input_events"]
+    plant = json.loads((out / "plant_stats.json").read_text())
+    assert plant["outcome"] == "running"  # no crash: stopped with the vehicles still flying
+    hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
+    assert [(v["mode"], v["armed"]) for v in plant["vehicles"]] == [(hold, True)] * 3  # vehicle 2 by its failsafe
+    log = FlightLog.load_npz(out / "states.npz")
+    assert log.tension[log.t >= 5.0].min() > 1.0, log.tension[log.t >= 5.0].min()
+    settled = log.x0[log.t >= 15.0]
+    assert len(settled) > 700 and np.ptp(settled, axis=0).max() < settled_within_m, np.ptp(settled, axis=0)

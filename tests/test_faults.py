@@ -11,11 +11,10 @@ from gcs.demo import DemoConfig, run_demo
 from gcs.metrics import tracking_errors
 from gcs.metrics import FlightLog
 from protocol.impairment import ImpairedLink, ImpairmentSpecError, parse
-from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, px4_custom_mode
 from protocol.system import load_system
 from sitl_plant.clock import BootClock
 
-from .sitl_helpers import tlog_stamps
+from .sitl_helpers import fly_and_check_a_lost_px4_held, tlog_stamps
 
 SYSTEM = load_system("lee2014")
 SYSTEM_PERIOD_S = 0.005  # the control period and the plant's telemetry tick (200 Hz)
@@ -238,31 +237,12 @@ def test_vehicle_lost_for_good_rank_checked_and_the_rest_hold(tmp_path):
 
 
 def test_a_lost_px4_and_the_two_left_are_held_by_px4s_own_hold(tmp_path):
-    """lee2014_px4 on the px4 profile, vehicle 2 silent from 4 s for 7 s, declared lost at COM_OF_LOSS_T
-    (1 s), when its failsafe takes it to Hold: vehicles 1 and 3 are handed to Hold as well, and PX4's
-    own position control holds all three with the payload hanging between them until the flight ends,
-    "held", nobody disarmed. Before (the two-vehicle payload law, the same run): crashed 7.0 s into the
-    flight; measured since: the payload swings out 1.5 m as they brake and settles within 8 s, then
-    stays within 2 cm over [15, 19] s, tensions above 3.3 N throughout (2026-12-25)."""
-    out = tmp_path / "px4-lost"
-    summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=14.0,
-                                  lockstep=True, out=out, plots=False, record_mcap=False, progress=False,
-                                  impair="v2.blackout=4+7", initial_position=START, fly_options={"lost_after_s": 1.0}))
-    [lost] = summary["lost_vehicles"]
-    assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
-    assert "handed to their autopilots' hold (PX4 Hold" in lost["action"], lost
-    assert lost["in_hold_at_end"] == {"1": True, "3": True}, lost  # their HEARTBEATs show AUTO.LOITER
-    assert 2 <= lost["hold_commands"] <= 2 * 3, lost  # one each, resent while no HEARTBEAT showed Hold (1 Hz)
-    assert summary["outcome"] == "held", summary["input_events"]
-    plant = json.loads((out / "plant_stats.json").read_text())
-    assert plant["outcome"] == "running"  # no crash: stopped with the vehicles still flying
-    hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
-    assert [(v["mode"], v["armed"]) for v in plant["vehicles"]] == [(hold, True)] * 3  # vehicle 2 by its failsafe
-    log = FlightLog.load_npz(out / "states.npz")
-    after = log.t >= 5.0
-    assert log.tension[after].min() > 1.0, log.tension[after].min()  # measured 3.38 N
-    settled = log.x0[log.t >= 15.0]
-    assert len(settled) > 700 and np.ptp(settled, axis=0).max() < 0.06, np.ptp(settled, axis=0)  # measured 0.019 m
+    """On the emulated px4 profile (tests.sitl_helpers.fly_and_check_a_lost_px4_held): vehicle 2 lost at
+    COM_OF_LOSS_T, the two left handed to Hold as well, PX4's own position control holding all three.
+    Before (the two-vehicle payload law, the same run): crashed 7.0 s into the flight. Measured since:
+    the payload swings out 1.5 m as they brake, settles within 8 s, then stays within 2 cm over
+    [15, 19] s (limit 6 cm), tensions above 3.3 N throughout (2026-12-25)."""
+    fly_and_check_a_lost_px4_held(tmp_path / "px4-lost")
 
 
 def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path):

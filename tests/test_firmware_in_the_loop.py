@@ -20,7 +20,7 @@ from protocol.system import load_system
 from sitl_plant.firmware import ARDUCOPTER, PX4_DIR
 
 from .helpers import ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth
-from .sitl_helpers import running_plant
+from .sitl_helpers import fly_and_check_a_lost_px4_held, running_plant
 
 needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCopter SITL build at {ARDUCOPTER}")
 needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").exists(), reason=f"no PX4 SITL build at {PX4_DIR}")
@@ -185,3 +185,12 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
     assert counters["future_vehicle_samples"] == 0 and not any(counters["address_changes"].values()), counters
     assert summary["control_errors"] == 0 and summary["setpoints_rejected"] == 0
     assert not any(v["armed"] for v in plant["vehicles"])
+
+
+@needs_px4
+def test_three_px4s_one_lost_and_the_two_left_hold_the_payload_in_px4s_own_hold(tmp_path):
+    """The lost-vehicle test of the emulated px4 profile (tests/test_faults.py) on three real PX4s: vehicle
+    2's own failsafe (COM_OBL_RC_ACT 5) and the mode command the ground controller sends the other two
+    both end in PX4's Hold, and the three hold the payload. Measured (2026-12-25): settled within 4 s of
+    the loss, within 1.5 cm over [15, 19] s (limit 5 cm), tensions above 3.3 N; 25 s here."""
+    fly_and_check_a_lost_px4_held(tmp_path / "px4-lost", plant_args=("--firmware", "px4"), settled_within_m=0.05)
