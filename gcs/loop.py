@@ -14,7 +14,8 @@ disarmed over the stand.
 A vehicle whose telemetry stays away longer than ``lost_after_s`` is lost for good:
 it gets no more setpoints (its own failsafe flies it), the rank of P over the
 vehicles left is checked and reported, and the payload is brought smoothly to a
-stop and held where it is (see :meth:`FlightLoop._check_lost`).
+stop and held where it is; where every vehicle is a PX4, by their own Hold, and the
+flight then ends "held" in the air (see :meth:`FlightLoop._check_lost`).
 
 Concerns in their own files, as mixins of :class:`FlightLoop`: waiting for inputs
 (:mod:`.input_wait`), the end sequence (:mod:`.landing`), lost vehicles (:mod:`.lost_vehicles`).
@@ -101,6 +102,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         self.lost: set[int] = set()  # vehicle ids lost for good this flight
         self.autopilot_hold: list[int] = []  # vehicles handed to their autopilots' own hold (gcs.lost_vehicles)
         self.hold_commanded_at: dict[int, float] = {}  # flight time of each one's last mode command
+        self.hold_confirmed: set[int] = set()  # those whose HEARTBEAT has shown the hold
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
         self.waiting_over_stand = False
@@ -117,18 +119,23 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         return times
 
     def run(self) -> FlightResult:
-        """Fly until the plant reports the payload landed or crashed.
+        """Fly until the plant reports the payload landed or crashed, or (vehicles handed to their
+        autopilots' hold) until the flight's end, "held".
 
         Ctrl-C (SIGINT) once in flight ends the trajectory where it is: the payload is flown back to
         its stand and landed as at the trajectory's end (disarming in the air would drop it). Ctrl-C
-        again, or before take-off, disarms at once, where the vehicles are.
+        again, or before take-off, disarms at once, where the vehicles are. With the vehicles in their
+        autopilots' hold, Ctrl-C ends the flight "held" and disarms nobody.
         """
         outcome = None
         while outcome is None:
             try:
                 outcome = self._fly()
             except KeyboardInterrupt:
-                if self.last_phase != zenoh_link.PHASE_FLYING:
+                if self.autopilot_hold:
+                    self.return_requested = True  # _fly ends "held" at its next cycle
+                    log.warning("interrupted: the vehicles stay in their autopilots' hold, armed, in the air")
+                elif self.last_phase != zenoh_link.PHASE_FLYING:
                     outcome = "interrupted"
                     log.warning("interrupted before take-off: disarming now (the payload is on its stand)")
                     self._disarm_all()
@@ -145,7 +152,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         return self._result(outcome)
 
     def _fly(self) -> str:
-        """The control loop; returns the plant's outcome ("landed" or "crashed")."""
+        """The control loop; returns the plant's outcome ("landed" or "crashed"), or "held"."""
         last_input_ns = time.monotonic_ns()
         while True:
             self._wait()

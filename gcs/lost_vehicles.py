@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from protocol import zenoh_link
 from protocol.mavlink_link import mavlink
 from protocol.state import SystemState
 from protocol.system import allocation_rank
@@ -50,6 +51,7 @@ class LostVehicleHold:
             return
         self.lost.update(newly)
         remaining = [vid for vid in self.ids if vid not in self.lost]
+        self.autopilot_hold = [vid for vid in self.autopilot_hold if vid not in self.lost]
         rank = allocation_rank(self.system.attach[[self.ids.index(v) for v in remaining]])
         verdict = (f"rank(P) = {rank} < 6: they cannot control the payload's attitude on their own"
                    if rank < 6 else "rank(P) = 6: they could still control the payload")
@@ -58,9 +60,10 @@ class LostVehicleHold:
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None  # prepared with the old allocation
         if self._hand_to_autopilot_hold(t, remaining):
+            self._hold(t)  # what the setpoints still streamed follow, and what the flight is logged against
             action = (f"vehicles {remaining} handed to their autopilots' hold ({self.autopilots[remaining[0]].name} "
-                      "Hold, AUTO.LOITER): each holds its position and the payload hangs between them; no return "
-                      "to the stand and no disarm (land them from the autopilots)")
+                      "Hold, AUTO.LOITER), where the lost one's failsafe is: each holds its position and the payload "
+                      "hangs between them; no return to the stand and no disarm (land them from the autopilots)")
         else:
             action = "none (already returning to the stand)" if self.ending else self._hold(t)
         self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
@@ -77,25 +80,34 @@ class LostVehicleHold:
         bring the payload anywhere but under the anchor. The vehicles' own position controllers,
         all in the same Hold, held it in every trial. The setpoint stream goes on (PX4 flies it only
         in OFFBOARD; in lockstep the plant's clock counts on it); the flight then ends "held"."""
-        if not remaining or any(getattr(self.autopilots.get(v), "hold_mode", None) is None for v in remaining):
+        # Only in flight, before the end sequence (whose disarm may be out already), and only where the
+        # lost vehicles are such an anchor too (their failsafe that hold: checked on PX4 only).
+        if (not remaining or self.ending or self.last_phase != zenoh_link.PHASE_FLYING
+                or any(getattr(self.autopilots.get(v), "hold_mode", None) is None for v in self.ids)):
             return False
         self.autopilot_hold = list(remaining)
-        self._keep_handing_to_hold(t)
+        for vid in remaining:  # all of them, even one showing Hold now: PX4's failsafe Hold leaves for OFFBOARD
+            self._command_hold(t, vid)  # once setpoints resume, a commanded Hold does not
         return True
 
+    def _command_hold(self, t: float, vid: int) -> None:
+        self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                *self.autopilots[vid].hold_mode)
+        self.hold_commanded_at[vid] = t
+        self.counts["hold_commands"] += 1
+
     def _keep_handing_to_hold(self, t: float) -> None:
-        """The mode command again, every HOLD_COMMAND_RESEND_S of flight time, to each vehicle whose
-        HEARTBEAT does not show the hold yet: on a lossy link one command may not arrive, and a vehicle
-        left in OFFBOARD would fly the degraded law's setpoints."""
+        """Until each vehicle's HEARTBEAT has shown the hold once, the mode command again every
+        HOLD_COMMAND_RESEND_S of flight time: on a lossy link one command may not arrive, and a vehicle
+        left in OFFBOARD would fly the degraded law's setpoints. Not after: a mode the pilot or the
+        autopilot chooses then (Land, Position) is theirs."""
         for vid in self.autopilot_hold:
-            autopilot = self.autopilots[vid]
-            if autopilot.in_hold(self.links.vehicles[vid]):
+            if vid in self.hold_confirmed:
                 continue
-            if t - self.hold_commanded_at.get(vid, float("-inf")) >= HOLD_COMMAND_RESEND_S:
-                self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                        *autopilot.hold_mode)
-                self.hold_commanded_at[vid] = t
-                self.counts["hold_commands"] += 1
+            if self.autopilots[vid].in_hold(self.links.vehicles[vid]):
+                self.hold_confirmed.add(vid)
+            elif t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:
+                self._command_hold(t, vid)
 
     def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:
         """Integral action on the payload position, spent on the lost links' assumed forces (payload frame).

@@ -207,12 +207,12 @@ def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_wit
                                   lockstep=True, out=out, plots=False, record_mcap=False, progress=False,
                                   plant_args=plant_args, impair="v2.blackout=4+7", initial_position=(0.0, 4.2, -0.5),
                                   fly_options={"lost_after_s": 1.0}))
+    assert summary["outcome"] == "held", summary["input_events"]
     [lost] = summary["lost_vehicles"]
     assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
     assert "handed to their autopilots' hold (PX4 Hold" in lost["action"], lost
     assert lost["in_hold_at_end"] == {"1": True, "3": True}, lost  # their HEARTBEATs show AUTO.LOITER
     assert 2 <= lost["hold_commands"] <= 2 * 3, lost  # one each, resent while no HEARTBEAT showed Hold (1 Hz)
-    assert summary["outcome"] == "held", summary["input_events"]
     plant = json.loads((out / "plant_stats.json").read_text())
     assert plant["outcome"] == "running"  # no crash: stopped with the vehicles still flying
     hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
