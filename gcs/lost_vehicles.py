@@ -59,13 +59,14 @@ class LostVehicleHold:
         # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None  # prepared with the old allocation
-        if self._hand_to_autopilot_hold(t, remaining):
-            self._hold(t)  # what the setpoints still streamed follow, and what the flight is logged against
+        handed = self._hand_to_autopilot_hold(t, remaining)
+        # The payload law's hold: flown, or (handed over) what the setpoints still streamed follow and
+        # what the flight is logged against.
+        action = "none (already returning to the stand)" if self.ending else self._hold(t)
+        if handed:
             action = (f"vehicles {remaining} handed to their autopilots' hold ({self.autopilots[remaining[0]].name} "
                       "Hold, AUTO.LOITER), where the lost one's failsafe is: each holds its position and the payload "
                       "hangs between them; no return to the stand and no disarm (land them from the autopilots)")
-        else:
-            action = "none (already returning to the stand)" if self.ending else self._hold(t)
         self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
                      f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
         self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))

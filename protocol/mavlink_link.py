@@ -43,10 +43,6 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
 def px4_main_mode(custom_mode: int) -> int:
     return (int(custom_mode) >> 16) & 0xFF
 
-
-def px4_sub_mode(custom_mode: int) -> int:
-    return (int(custom_mode) >> 24) & 0xFF
-
 # SET_ATTITUDE_TARGET type_mask bits.
 IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE = 1, 2, 4
 IGNORE_THROTTLE, IGNORE_ATTITUDE = 64, 128

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import logging
 
-from protocol.mavlink_link import ALL_RATES, PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, px4_main_mode, px4_sub_mode
+from protocol.mavlink_link import ALL_RATES, PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, px4_custom_mode, px4_main_mode
 
 from ..vehicles import VehicleLinks, VehicleTelemetry
 from .base import Autopilot, ModeChange
@@ -59,7 +59,7 @@ class PX4(Autopilot):
     hold_mode = (PX4_AUTO, PX4_AUTO_LOITER)
 
     def in_hold(self, v: VehicleTelemetry) -> bool:
-        return px4_main_mode(v.custom_mode) == PX4_AUTO and px4_sub_mode(v.custom_mode) == PX4_AUTO_LOITER
+        return v.custom_mode == px4_custom_mode(*self.hold_mode)
 
     def configure(self, links: VehicleLinks, vid: int) -> None:
         loss = links.read_param(vid, "COM_OF_LOSS_T")
