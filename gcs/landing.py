@@ -1,7 +1,8 @@
 """The end of a flight: the return to the stand at the trajectory's end (or on Ctrl-C), the hold
 over it and the disarm, only with the payload resting on the stand (disarming in the air drops it).
 
-A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``trajectory``, ``stand``,
+A mixin of :class:`gcs.loop.FlightLoop` (its return is also the end of a rejoin, :mod:`.rejoin`): it
+uses the loop's ``config``, ``trajectory``, ``stand``,
 ``estimate``, ``links``, ``ids``, ``counts`` and ``_say``.
 """
 
@@ -31,10 +32,7 @@ class EndSequence:
             at = min(t, self.config.duration_s)
             if self.return_requested:
                 self._say(t, f"trajectory ended at {at:.2f} s (interrupted): returning to the stand")
-            self.trajectory = Then(self.trajectory, ReturnToRest(self.trajectory.at(at), tuple(self.stand),
-                                                                 self.config.return_s), at)
-            self.ending = True
-            self.disarm_at = at + self.config.return_s + self.config.hold_s
+            self._return_to_stand(at, ReturnToRest(self.trajectory.at(at), tuple(self.stand), self.config.return_s))
         if self.disarm_at is not None and t >= self.disarm_at:
             if not self._over_stand() and t < self.disarm_at + self.config.land_wait_s:
                 if not self.waiting_over_stand:
@@ -49,6 +47,12 @@ class EndSequence:
             self.disarm_at = None
             return True
         return self.ending and self.disarm_at is None  # disarmed: waiting for the plant to report the landing
+
+    def _return_to_stand(self, at: float, move: ReturnToRest) -> None:
+        """From flight time ``at`` the reference is ``move`` (ending at the stand), then the hold over it and the disarm."""
+        self.trajectory = Then(self.trajectory, move, at)
+        self.ending = True
+        self.disarm_at = at + move.duration_s + self.config.hold_s
 
     def _stand_offset(self) -> float:
         return float(np.linalg.norm(self.estimate[1].x0 - self.stand)) if self.estimate else float("inf")

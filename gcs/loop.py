@@ -15,10 +15,13 @@ A vehicle whose telemetry stays away longer than ``lost_after_s`` is lost for go
 it gets no more setpoints (its own failsafe flies it), the rank of P over the
 vehicles left is checked and reported, and the payload is brought smoothly to a
 stop and held where it is; where every vehicle is a PX4, by their own Hold, and the
-flight then ends "held" in the air (see :meth:`FlightLoop._check_lost`).
+flight then ends "held" in the air (see :meth:`FlightLoop._check_lost`), unless the lost
+vehicle's link comes back: then all are taken back to OFFBOARD and the payload is flown
+home and landed (:mod:`.rejoin`).
 
 Concerns in their own files, as mixins of :class:`FlightLoop`: waiting for inputs
-(:mod:`.input_wait`), the end sequence (:mod:`.landing`), lost vehicles (:mod:`.lost_vehicles`).
+(:mod:`.input_wait`), the end sequence (:mod:`.landing`), lost vehicles (:mod:`.lost_vehicles`) and their
+rejoin (:mod:`.rejoin`).
 What a flight is given and returns is :mod:`.flight`; connecting, waiting and setting up before the
 loop, :mod:`.ground_station`.
 """
@@ -47,6 +50,7 @@ from .lost_vehicles import LostVehicleHold
 from .metrics import FlightLog
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict, whole_ticks
+from .rejoin import LostVehicleRejoin
 from .trajectory import Hover, named
 from .vehicles import VehicleLinks
 
@@ -59,13 +63,13 @@ TIMESYNC_EVERY_CYCLES = 40
 CLOCK_SYNC_WAIT_S = 0.05  # see FlightLoop._sync_clocks_exactly
 
 
-class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
+class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
     """One flight's control cycles; see the module docstring for the sequence."""
 
     def __init__(self, config: FlyConfig, links: VehicleLinks, inputs, ctrl: Controller, autopilots=None):
         self.config, self.links, self.inputs = config, links, inputs
         s = self.system = config.system
-        self.ctrl = ctrl
+        self.ctrl = self.full_ctrl = ctrl  # ctrl is replaced by a degraded one while vehicles are lost
         self.stand = inputs.latest()[0].x0.copy()
         self.trajectory = (Hover(position=tuple(self.stand + np.array([0.0, 0.0, -0.5])))
                            if config.trajectory == "hover" else named(config.trajectory))
@@ -93,7 +97,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         self.last_cycle_ms = -1
         self.counts = dict(missed=0, saturated=0, slack=0, control_errors=0, cycles=0, fallback_cycles=0,
                            dead_reckoning_cycles=0, withheld_setpoints=0, reconstructed_links=0, forced_disarms=0,
-                           zenoh_presence_losses=0, hold_commands=0)
+                           zenoh_presence_losses=0, hold_commands=0, rejoin_commands=0)
         self.compute, self.input_wait, self.timeline = [], [], []
         self.ahead = None  # (reference time, reference, feed-forward, trajectory) prepared for the next tick
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
@@ -105,6 +109,9 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
         self.hold_confirmed: set[int] = set()  # those whose HEARTBEAT has shown the hold
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
+        self.back_since: dict[int, float] = {}  # lost vehicle id -> flight time its telemetry came back (gcs.rejoin)
+        self.rejoin = None  # a gcs.rejoin.Rejoin under way
+        self.rejoins_given_up = 0
         self.waiting_over_stand = False
         self.last_phase = None
         self.plant_present = inputs.presence.ready  # the plant's liveliness token seen (Zenoh reaches it: router, network, plant)
@@ -220,11 +227,17 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold):
             ages = self.health.update(times, t, now=now)
             self._watch_presence(t)
             self._check_lost(t, ages)
+            self._check_rejoin(t, ages)
             if self.autopilot_hold:
-                # Their autopilots hold them; nothing brings the payload back to its stand or lands it.
-                # The flight ends when it would have (or on Ctrl-C), nobody disarmed.
-                self._keep_handing_to_hold(t)
-                if self.return_requested or t >= self.config.duration_s + self.config.return_s + self.config.hold_s:
+                # Their autopilots hold them; nothing brings the payload back to its stand or lands it
+                # unless the lost vehicle's link comes back (gcs.rejoin). The flight ends when it would
+                # have (or on Ctrl-C), nobody disarmed; a rejoin under way is finished or given up first.
+                if self.return_requested and self.rejoin is not None:
+                    self._give_up_rejoin(t, "interrupted")
+                if self.rejoin is None:
+                    self._keep_handing_to_hold(t)
+                if self.rejoin is None and (self.return_requested or t >= self.config.duration_s
+                                            + self.config.return_s + self.config.hold_s):
                     held = {str(vid): self.autopilots[vid].in_hold(self.links.vehicles[vid]) for vid in self.autopilot_hold}
                     self.lost_events[-1].update(in_hold_at_end=held, hold_commands=self.counts["hold_commands"])
                     self._say(t, f"flight ended with vehicles {self.autopilot_hold} in their autopilots' hold "

@@ -45,11 +45,15 @@ class LostVehicleHold:
         for vid in sorted(self.lost - self.back_reported):
             if ages[f"vehicle {vid}"] <= cfg.stale_after_s:
                 self.back_reported.add(vid)
-                self._say(t, f"vehicle {vid} telemetry back; not rejoined (lost for good this flight)")
+                how = ("rejoined if it stays (gcs.rejoin)" if self.config.rejoin and self.autopilot_hold
+                       else "not rejoined (lost for good this flight)")
+                self._say(t, f"vehicle {vid} telemetry back; {how}")
         newly = [vid for vid in self.ids if vid not in self.lost and ages[f"vehicle {vid}"] > cfg.lost_after_s]
         if not newly:
             return
         self.lost.update(newly)
+        self.rejoin = None  # a rejoin under way (gcs.rejoin) ends with a vehicle lost again
+        self.back_reported -= set(newly)
         remaining = [vid for vid in self.ids if vid not in self.lost]
         self.autopilot_hold = [vid for vid in self.autopilot_hold if vid not in self.lost]
         rank = allocation_rank(self.system.attach[[self.ids.index(v) for v in remaining]])

@@ -21,7 +21,7 @@ from gcs.demo import DemoConfig, run_demo, stop_plant
 from gcs.metrics import FlightLog
 from gcs.vehicles import VehicleLinks
 from protocol import zenoh_link
-from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, px4_custom_mode
+from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, px4_custom_mode
 from protocol.system import load_system
 
 # How long a plant may take to get ready: on a cold numba cache it compiles its kernels first
@@ -198,26 +198,76 @@ def tlog_stamps(tlog) -> tuple[dict, dict]:
     return telemetry, setpoints
 
 
-def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_within_m: float = 0.06) -> None:
+def _fly_a_lost_px4(out: Path, plant_args: tuple, rejoin: bool) -> tuple[dict, dict, FlightLog]:
     """lee2014_px4, 14 s from the figure-eight's start, vehicle 2 silent from 4 s for 7 s and declared
     lost at COM_OF_LOSS_T (1 s), when its failsafe takes it to Hold: the two left are handed to Hold as
-    well (gcs.lost_vehicles), all three hold the payload, and the flight ends "held", nobody disarmed,
-    with the payload within ``settled_within_m`` (each axis) over its last 4 s."""
+    well (gcs.lost_vehicles). Its telemetry is back at 11 s. The summary, the plant's stats and the log."""
     summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=14.0,
                                   lockstep=True, out=out, plots=False, record_mcap=False, progress=False,
                                   plant_args=plant_args, impair="v2.blackout=4+7", initial_position=(0.0, 4.2, -0.5),
-                                  fly_options={"lost_after_s": 1.0}))
-    assert summary["outcome"] == "held", summary["input_events"]
+                                  fly_options={"lost_after_s": 1.0, "rejoin": rejoin}))
     [lost] = summary["lost_vehicles"]
     assert lost["vehicles"] == [2] and lost["remaining"] == [1, 3] and lost["rank"] == 5, lost
     assert "handed to their autopilots' hold (PX4 Hold" in lost["action"], lost
+    return summary, json.loads((out / "plant_stats.json").read_text()), FlightLog.load_npz(out / "states.npz")
+
+
+def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_within_m: float = 0.06) -> None:
+    """:func:`_fly_a_lost_px4` with no rejoin (``gcs fly --no-rejoin``): all three hold the payload in Hold
+    though vehicle 2's link is back, and the flight ends "held", nobody disarmed, with the payload within
+    ``settled_within_m`` (each axis) over its last 4 s."""
+    summary, plant, log = _fly_a_lost_px4(out, plant_args, rejoin=False)
+    assert summary["outcome"] == "held", summary["input_events"]
+    [lost] = summary["lost_vehicles"]
+    assert "rejoined_at_s" not in lost, lost
     assert lost["in_hold_at_end"] == {"1": True, "3": True}, lost  # their HEARTBEATs show AUTO.LOITER
     assert 2 <= lost["hold_commands"] <= 2 * 3, lost  # one each, resent while no HEARTBEAT showed Hold (1 Hz)
-    plant = json.loads((out / "plant_stats.json").read_text())
     assert plant["outcome"] == "running"  # no crash: stopped with the vehicles still flying
     hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
     assert [(v["mode"], v["armed"]) for v in plant["vehicles"]] == [(hold, True)] * 3  # vehicle 2 by its failsafe
-    log = FlightLog.load_npz(out / "states.npz")
     assert log.tension[log.t >= 5.0].min() > 1.0, log.tension[log.t >= 5.0].min()
     settled = log.x0[log.t >= 15.0]
     assert len(settled) > 700 and np.ptp(settled, axis=0).max() < settled_within_m, np.ptp(settled, axis=0)
+
+
+def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple = (), rejoin_error_m: float = 0.25) -> None:
+    """:func:`_fly_a_lost_px4` with the rejoin (gcs.rejoin): vehicle 2, back for 1 s at 12 s, is commanded
+    Hold, then the full law is streamed to all and OFFBOARD commanded to all; the payload is flown from
+    where it was held back to its stand and landed, all three disarmed. From the switch on the payload
+    stays within ``rejoin_error_m`` of its reference, and vehicle 2 shows no OFFBOARD before the command
+    (its failsafe's Hold would have given way to the first setpoint)."""
+    summary, plant, log = _fly_a_lost_px4(out, plant_args, rejoin=True)
+    assert summary["outcome"] == "landed", summary["input_events"]
+    [lost] = summary["lost_vehicles"]
+    # back at 11 s, 1 s steady, the Hold's ACK (0.2 s), 0.5 s of stream, a HEARTBEAT showing OFFBOARD
+    assert 12.7 <= lost["rejoined_at_s"] <= 15.0, lost
+    assert 4 <= lost["rejoin_commands"] <= 12, lost  # one Hold, three OFFBOARD, resent while no HEARTBEAT showed it
+    assert plant["outcome"] == "landed"
+    offboard = px4_custom_mode(PX4_OFFBOARD, 0)
+    assert [(v["mode"], v["armed"]) for v in plant["vehicles"]] == [(offboard, False)] * 3
+    assert log.tension[log.t >= 5.0].min() > 1.0, log.tension[log.t >= 5.0].min()
+    after = log.t >= lost["rejoined_at_s"] - 0.5  # the reference is the hold where the payload is from 12.2 s
+    error = np.linalg.norm(log.x0[after] - log.x0_des[after], axis=1)
+    assert error.max() < rejoin_error_m, error.max()
+    modes = mode_timeline(out / "telemetry.tlog")
+    hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
+    handed = next(ts for ts, _, kind, value in modes if kind == "command" and value == (PX4_AUTO, PX4_AUTO_LOITER))
+    back_to_offboard = next(ts for ts, vid, kind, value in modes
+                            if kind == "command" and vid == 2 and value == (PX4_OFFBOARD, 0) and ts > handed)
+    shown = [value for ts, vid, kind, value in modes if kind == "heartbeat" and vid == 2 and handed < ts < back_to_offboard]
+    assert hold in shown and offboard not in shown, [hex(m) for m in shown]
+
+
+def mode_timeline(tlog: Path) -> list[tuple]:
+    """In order: (tlog time, vehicle id, "heartbeat", custom_mode) for each HEARTBEAT a vehicle sent, and
+    (time, target, "command", (main, sub)) for each DO_SET_MODE sent to one."""
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog))
+    timeline = []
+    while (msg := log.recv_match(type=["HEARTBEAT", "COMMAND_LONG"])) is not None:
+        if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+            timeline.append((msg._timestamp, msg.get_srcSystem(), "heartbeat", msg.custom_mode))
+        elif msg.get_type() == "COMMAND_LONG" and msg.command == 176:  # MAV_CMD_DO_SET_MODE
+            timeline.append((msg._timestamp, msg.target_system, "command", (round(msg.param2), round(msg.param3))))
+    return timeline

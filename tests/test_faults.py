@@ -14,7 +14,7 @@ from protocol.impairment import ImpairedLink, ImpairmentSpecError, parse
 from protocol.system import load_system
 from sitl_plant.clock import BootClock
 
-from .sitl_helpers import fly_and_check_a_lost_px4_held, tlog_stamps
+from .sitl_helpers import fly_and_check_a_lost_px4_held, fly_and_check_a_lost_px4_rejoined, tlog_stamps
 
 SYSTEM = load_system("lee2014")
 SYSTEM_PERIOD_S = 0.005  # the control period and the plant's telemetry tick (200 Hz)
@@ -243,6 +243,14 @@ def test_a_lost_px4_and_the_two_left_are_held_by_px4s_own_hold(tmp_path):
     the payload swings out 1.5 m as they brake, settles within 8 s, then stays within 2 cm over
     [15, 19] s (limit 6 cm), tensions above 3.3 N throughout (2026-12-25)."""
     fly_and_check_a_lost_px4_held(tmp_path / "px4-lost")
+
+
+def test_a_lost_px4_held_by_px4s_own_hold_is_rejoined_when_its_link_is_back_and_the_payload_landed(tmp_path):
+    """The same loss, and vehicle 2's telemetry back at 11 s (tests.sitl_helpers.fly_and_check_a_lost_px4_rejoined,
+    gcs.rejoin): taken back at 12 s, all three in OFFBOARD at 12.7 s, the payload flown 8.4 m home in
+    13.7 s and landed. Measured (2026-12-25): within 7.5 cm of its reference from the switch on (limit
+    25 cm), tensions above 3.0 N. Before: the flight ended held, the link back or not."""
+    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-rejoined")
 
 
 def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path):

@@ -20,7 +20,7 @@ from protocol.system import load_system
 from sitl_plant.firmware import ARDUCOPTER, PX4_DIR
 
 from .helpers import ATTITUDE_ERROR_GROWTH_LIMIT, attitude_error_growth
-from .sitl_helpers import fly_and_check_a_lost_px4_held, running_plant
+from .sitl_helpers import fly_and_check_a_lost_px4_rejoined, running_plant
 
 needs_ardupilot = pytest.mark.skipif(not ARDUCOPTER.exists(), reason=f"no ArduCopter SITL build at {ARDUCOPTER}")
 needs_px4 = pytest.mark.skipif(not (PX4_DIR / "bin" / "px4").exists(), reason=f"no PX4 SITL build at {PX4_DIR}")
@@ -188,9 +188,13 @@ def test_gcs_fly_flies_three_px4s_through_the_figure_eight_within_the_floor_and_
 
 
 @needs_px4
-def test_three_px4s_one_lost_and_the_two_left_hold_the_payload_in_px4s_own_hold(tmp_path):
-    """The lost-vehicle test of the emulated px4 profile (tests/test_faults.py) on three real PX4s: vehicle
+def test_three_px4s_one_lost_held_in_px4s_own_hold_then_rejoined_and_landed(tmp_path):
+    """The lost-vehicle tests of the emulated px4 profile (tests/test_faults.py) on three real PX4s: vehicle
     2's own failsafe (COM_OBL_RC_ACT 5) and the mode command the ground controller sends the other two
-    both end in PX4's Hold, and the three hold the payload. Measured (2026-12-25): settled within 4 s of
-    the loss, within 1.5 cm over [15, 19] s (limit 5 cm), tensions above 3.3 N; 25 s here."""
-    fly_and_check_a_lost_px4_held(tmp_path / "px4-lost", plant_args=("--firmware", "px4"), settled_within_m=0.05)
+    both end in PX4's Hold, the three hold the payload, and when vehicle 2's link is back all three are
+    taken back to OFFBOARD (vehicle 2 first commanded Hold, so that the firmware's failsafe, which clears
+    when setpoints resume, does not take it back alone), the payload flown home and landed. Measured
+    (2026-12-25): the hold settled within 4 s of the loss, within 1.5 cm over [15, 19] s when left held;
+    rejoined at 13.2 s, within 9.9 cm of the reference from the switch on (limit 25 cm), landed, tensions
+    above 3.2 N; 26 s here. Only the rejoin is flown here: the held end is the same code as emulated."""
+    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-lost", plant_args=("--firmware", "px4"))

@@ -42,6 +42,9 @@ class Autopilot:
     # which the ground controller hands a vehicle when the payload law can no longer fly the rest
     # (gcs.lost_vehicles); None where there is none the ground controller can count on.
     hold_mode = None  # a class attribute, not a field: each autopilot's own
+    # The DO_SET_MODE parameters of the mode that flies SET_ATTITUDE_TARGET, for a command in flight
+    # (gcs.rejoin); None where the set-up's own sequence is the only way in.
+    flying_mode = None
 
     def in_hold(self, v: VehicleTelemetry) -> bool:
         """The vehicle's HEARTBEAT shows :attr:`hold_mode`."""

@@ -57,6 +57,7 @@ class PX4(Autopilot):
     # intention, so setpoints that go on arriving do not bring the vehicle back to OFFBOARD (they are
     # flown only in OFFBOARD: MavlinkReceiver::handle_message_set_attitude_target).
     hold_mode = (PX4_AUTO, PX4_AUTO_LOITER)
+    flying_mode = (PX4_OFFBOARD, 0)
 
     def in_hold(self, v: VehicleTelemetry) -> bool:
         return v.custom_mode == px4_custom_mode(*self.hold_mode)
@@ -87,7 +88,7 @@ class PX4(Autopilot):
                          "attitude_lead_s": [round(x, 4) for x in self.attitude_lead_s]}
 
     def enter_flying_mode(self, links: VehicleLinks, vid: int) -> ModeChange:
-        return self.set_mode(links, vid, "OFFBOARD", PX4_OFFBOARD, 0)
+        return self.set_mode(links, vid, "OFFBOARD", *self.flying_mode)
 
     def in_flying_mode(self, v: VehicleTelemetry) -> bool:
         return px4_main_mode(v.custom_mode) == PX4_OFFBOARD

@@ -1,0 +1,199 @@
+"""A lost vehicle's link back: the vehicles held by their autopilots taken back, and the payload flown home.
+
+With every vehicle a PX4 and one lost, all three are in PX4's Hold (:mod:`.lost_vehicles`): the lost
+one by its offboard failsafe, the others by command. When the lost vehicle's telemetry has been back
+for ``REJOIN_AFTER_S`` without a break, the ground controller takes them back, each step confirmed by
+the vehicles before the next:
+
+1. **Hold commanded to the vehicle that came back** (its ACCEPTED ACK). Its Hold is the failsafe's, and
+   the failsafe clears as soon as the offboard signal is back (``Failsafe::checkModeFallback``, the
+   WhenConditionClears of PX4-Autopilot ``src/modules/commander/failsafe/failsafe.cpp``; measured on the
+   firmware, docs/ground_controller_on_autopilots.md): the first setpoint it got would take it alone
+   to OFFBOARD while the others still hold their positions. A commanded Hold is the user's intention
+   (``UserModeIntention::change``) and stays.
+2. **The full law streamed to all**, for the payload held where it is (its measured position and
+   heading), for ``PRESTREAM_S``: PX4 takes OFFBOARD only with the offboard signal
+   (``OffboardChecks::checkAndReport``), as at the set-up (:mod:`gcs.autopilots.px4`).
+3. **OFFBOARD commanded to all at once**, resent every ``REJOIN_RESEND_S`` to any whose HEARTBEAT
+   does not show it yet (one HEARTBEAT asked for out of turn after each send).
+
+Then the flight ends as any does: the payload flown back to its stand (no faster than
+``RETURN_PEAK_SPEED_M_S`` at the move's peak), held over it, set down and the vehicles disarmed. A step
+not confirmed within ``REJOIN_GIVE_UP_S`` (a refusal, a link that goes again) gives the rejoin up, once
+and for the flight: the vehicles are commanded Hold again and the flight ends "held", as without the
+link back (so does Ctrl-C during a rejoin). A vehicle lost
+again after step 2 is lost again, as the first time.
+
+A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
+``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``autopilot_hold``, ``hold_confirmed``, ``estimate``,
+``trajectory``, ``stand``, ``lost_events``, ``counts``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from protocol.mavlink_link import mavlink
+
+from .trajectory import Hover, ReturnToRest, yaw_of
+
+# The lost vehicle's telemetry back this long, without a gap of stale_after_s, before it is taken back.
+REJOIN_AFTER_S = 1.0
+# The full law's setpoints streamed to every vehicle this long before OFFBOARD is commanded: PX4 asks
+# for a stream before the switch (docs/en/flight_modes/offboard.md), and it must be flowing to the one
+# that came back, which got none while it was lost.
+PRESTREAM_S = 0.5
+# A mode command not confirmed yet is sent again this often (flight time): a HEARTBEAT, asked for out
+# of turn after each send, takes a round trip to show it.
+REJOIN_RESEND_S = 0.5
+# PX4 acknowledges a mode command twice: its MAVLink receiver ACCEPTED at once, then the commander its
+# own result (gcs.autopilots.base.confirm_modes); an ACCEPTED this old has had the second one's time.
+ACK_SETTLE_S = 0.2
+# A step not confirmed in this long gives the rejoin up (flight time).
+REJOIN_GIVE_UP_S = 5.0
+# The return from where the payload was held: the degree-9 rest-to-rest move peaks at 2.46 times its
+# mean speed; this is the paper's figure-eight's own top speed, about.
+RETURN_PEAK_SPEED_M_S = 1.5
+SMOOTH_STEP_PEAK_RATIO = 2.4609375  # max of d/dtau (126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9)
+HEARTBEAT_ID = 0
+
+HOLD_STEP, PRESTREAM_STEP, OFFBOARD_STEP = "hold", "prestream", "offboard"
+
+
+@dataclass
+class Rejoin:
+    """A rejoin under way: its step, since when, and the mode commands sent in it."""
+
+    vehicles: list[int]  # the lost ones that came back
+    step: str
+    since_s: float
+    sent_at_s: dict = field(default_factory=dict)  # vehicle id -> flight time of its last mode command
+    sent_ns: dict = field(default_factory=dict)  # vehicle id -> monotonic ns of its first one in this step
+    refusals: set = field(default_factory=set)  # vehicles whose refusal was reported in this step
+
+
+class LostVehicleRejoin:
+    """FlightLoop's taking back of vehicles held by their autopilots (see the module docstring)."""
+
+    def _check_rejoin(self, t: float, ages: dict) -> None:
+        """Watch the lost vehicles' telemetry and move the rejoin on by a step when its condition is met."""
+        if (not self.config.rejoin or not self.autopilot_hold or self.return_requested or self.rejoins_given_up
+                or any(getattr(self.autopilots.get(v), "flying_mode", None) is None for v in self.ids)):
+            return  # one try a flight: given up, the vehicles stay in their hold
+        for vid in self.lost:
+            if ages[f"vehicle {vid}"] <= self.config.stale_after_s:
+                self.back_since.setdefault(vid, t)
+            else:
+                self.back_since.pop(vid, None)
+        r = self.rejoin
+        if r is None:
+            if self.lost and all(v in self.back_since and t - self.back_since[v] >= REJOIN_AFTER_S for v in self.lost):
+                self._start_rejoin(t)
+            return
+        if r.step != OFFBOARD_STEP and any(v not in self.back_since for v in r.vehicles):
+            return self._give_up_rejoin(t, f"vehicle(s) {r.vehicles} silent again")
+        if t - r.since_s >= REJOIN_GIVE_UP_S:
+            return self._give_up_rejoin(t, f"step '{r.step}' not confirmed in {REJOIN_GIVE_UP_S:g} s")
+        if r.step == HOLD_STEP:
+            waiting = [v for v in r.vehicles if not self._mode_accepted(r, v)]
+            self._resend(t, r, waiting, self.autopilots[r.vehicles[0]].hold_mode)
+            if not waiting and t - r.since_s >= ACK_SETTLE_S:
+                self._stream_full_law(t)
+        elif r.step == PRESTREAM_STEP:
+            if t - r.since_s >= PRESTREAM_S:
+                self._command_flying_mode(t)
+        else:
+            waiting = [v for v in self.ids if not self.autopilots[v].in_flying_mode(self.links.vehicles[v])]
+            self._resend(t, r, waiting, self.autopilots[self.ids[0]].flying_mode)
+            if not waiting:
+                self._rejoined(t)
+
+    def _start_rejoin(self, t: float) -> None:
+        back = sorted(self.lost)
+        self.rejoin = Rejoin(vehicles=back, step=HOLD_STEP, since_s=t)
+        self._say(t, f"vehicle(s) {back} back for {REJOIN_AFTER_S:g} s: rejoining (Hold commanded to them, then "
+                     "the full law streamed, then OFFBOARD for all)")
+        for vid in back:
+            self._send_mode(t, self.rejoin, vid, self.autopilots[vid].hold_mode)
+
+    def _stream_full_law(self, t: float) -> None:
+        """Step 2: every vehicle flies the full law again, as far as the ground controller is concerned:
+        held where the payload is, streamed to all (PX4 flies it only once in OFFBOARD)."""
+        r = self.rejoin
+        self.lost.clear()
+        self.ctrl = self.full_ctrl
+        self.lost_force = None
+        self.ahead = None  # prepared with the degraded allocation
+        state = self.estimate[1]
+        self.trajectory = Hover(position=tuple(float(x) for x in state.x0), yaw_rad=yaw_of(state.R0))
+        self.rejoin = Rejoin(vehicles=r.vehicles, step=PRESTREAM_STEP, since_s=t)
+        self._say(t, f"vehicles {r.vehicles} in commanded Hold: the full law streamed to all, the payload held at "
+                     f"({state.x0[0]:.2f}, {state.x0[1]:.2f}, {state.x0[2]:.2f}) m NED")
+
+    def _command_flying_mode(self, t: float) -> None:
+        r = self.rejoin
+        self.rejoin = Rejoin(vehicles=r.vehicles, step=OFFBOARD_STEP, since_s=t)
+        self.hold_confirmed.clear()
+        for vid in self.ids:
+            self._send_mode(t, self.rejoin, vid, self.autopilots[vid].flying_mode)
+
+    def _rejoined(self, t: float) -> None:
+        """All in OFFBOARD: the flight's end, from where the payload was held."""
+        r = self.rejoin
+        self.rejoin = None
+        self.autopilot_hold = []
+        self.back_since.clear()
+        held_at = self.trajectory.at(t)
+        distance = float(np.linalg.norm(held_at.position - self.stand))
+        duration = max(self.config.return_s, SMOOTH_STEP_PEAK_RATIO * distance / RETURN_PEAK_SPEED_M_S)
+        self._return_to_stand(t, ReturnToRest(held_at, tuple(self.stand), duration))
+        self.lost_events[-1].update(rejoined_at_s=round(t, 3), rejoin_commands=self.counts["rejoin_commands"])
+        self._say(t, f"vehicle(s) {r.vehicles} rejoined: all in OFFBOARD; the payload flown {distance:.2f} m back to "
+                     f"its stand in {duration:.1f} s and landed")
+
+    def _give_up_rejoin(self, t: float, why: str) -> None:
+        """Back to the autopilots' hold, for every vehicle: the flight then ends "held"."""
+        r = self.rejoin
+        self.rejoin = None
+        self.rejoins_given_up += 1
+        self.lost_events[-1].update(rejoin_given_up=why)
+        if r.step == HOLD_STEP:  # nothing changed yet but the Hold commanded to the ones that came back
+            self._say(t, f"rejoin given up ({why}): vehicles stay in their autopilots' hold", error=True)
+            return
+        self.lost.update(r.vehicles)
+        self.ctrl = self.full_ctrl.degraded([self.ids.index(v) for v in r.vehicles])
+        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
+        self.ahead = None
+        self.autopilot_hold = [v for v in self.ids if v not in self.lost]
+        self.hold_confirmed.clear()
+        for vid in self.ids:
+            self._command_hold(t, vid)
+        self._say(t, f"rejoin given up ({why}): Hold commanded to every vehicle again", error=True)
+
+    def _send_mode(self, t: float, r: Rejoin, vid: int, mode: tuple) -> None:
+        r.sent_at_s[vid] = t
+        r.sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: an ACK may be in before it returns
+        self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *mode)
+        self.links.request_message(vid, HEARTBEAT_ID)
+        self.counts["rejoin_commands"] += 1
+
+    def _resend(self, t: float, r: Rejoin, waiting: list[int], mode: tuple) -> None:
+        """The mode command again to each vehicle in ``waiting`` whose last one is REJOIN_RESEND_S old;
+        a refusal (an ACK other than ACCEPTED) reported once per vehicle and step."""
+        for vid in waiting:
+            ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+            if (ack is not None and ack[1] >= r.sent_ns.get(vid, 0) and ack[0] != mavlink.MAV_RESULT_ACCEPTED
+                    and vid not in r.refusals):
+                r.refusals.add(vid)
+                self._say(t, f"vehicle {vid}: mode command refused in rejoin step '{r.step}': "
+                             f"{self.links.refusal(vid, ack[0])}", error=True)
+            if t - r.sent_at_s.get(vid, -np.inf) >= REJOIN_RESEND_S:
+                self._send_mode(t, r, vid, mode)
+
+    def _mode_accepted(self, r: Rejoin, vid: int) -> bool:
+        """An ACCEPTED ACK to a mode command since this step's first one."""
+        ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+        return ack is not None and vid in r.sent_ns and ack[1] >= r.sent_ns[vid] and ack[0] == mavlink.MAV_RESULT_ACCEPTED

@@ -1,0 +1,167 @@
+"""The rejoin of a lost PX4 (gcs.rejoin) as a state machine, without sockets: the flight loop's lost-vehicle,
+rejoin and end-sequence mixins on stand-in links whose vehicles answer mode commands as a PX4 does
+(``Commander::handle_command``: ACCEPTED and the mode in the next HEARTBEAT) or refuse them. The flights
+themselves, emulated and on the real firmware: tests/test_faults.py, tests/test_firmware_in_the_loop.py."""
+
+from __future__ import annotations
+
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gcs.autopilots.px4 import PX4
+from gcs.control import Controller
+from gcs.flight import FlyConfig
+from gcs.landing import EndSequence
+from gcs.lost_vehicles import LostVehicleHold
+from gcs.rejoin import PRESTREAM_S, REJOIN_AFTER_S, REJOIN_GIVE_UP_S, LostVehicleRejoin
+from gcs.trajectory import Hover
+from gcs.vehicles import RESULT_NAMES, VehicleTelemetry
+from protocol import zenoh_link
+from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, mavlink, px4_custom_mode
+from protocol.system import load_system
+
+SYSTEM = load_system("lee2014_px4")
+HOLD = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
+OFFBOARD = px4_custom_mode(PX4_OFFBOARD, 0)
+PERIOD_S = 0.005
+
+
+class Vehicles:
+    """Stand-in for gcs.vehicles.VehicleLinks: three PX4s in Hold that answer DO_SET_MODE at once,
+    ACCEPTED with the mode shown, or with ``refuse[vid]`` for the modes in ``refused_modes``."""
+
+    def __init__(self):
+        self.vehicles = {vid: VehicleTelemetry(vid, custom_mode=HOLD) for vid in (1, 2, 3)}
+        self.sent: list[tuple] = []  # (vehicle, (main, sub)) of each DO_SET_MODE
+        self.refuse: dict[int, int] = {}
+        self.refused_modes = {(PX4_OFFBOARD, 0)}
+
+    def send_command(self, vid, command, *params):
+        assert command == mavlink.MAV_CMD_DO_SET_MODE and params[0] == mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        mode = (int(params[1]), int(params[2]))
+        self.sent.append((vid, mode))
+        v = self.vehicles[vid]
+        result = self.refuse.get(vid, mavlink.MAV_RESULT_ACCEPTED) if mode in self.refused_modes else 0
+        v.acks[command] = (result, time.monotonic_ns())
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            v.custom_mode = px4_custom_mode(*mode)
+
+    def request_message(self, vid, message_id):
+        assert message_id == 0  # a HEARTBEAT: the stand-in's modes show at once
+
+    def refusal(self, vid, result):
+        return RESULT_NAMES[result]
+
+
+class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
+    """The state gcs.loop.FlightLoop keeps for these mixins, after vehicle 2 was lost at 5 s and 1 and 3
+    handed to Hold."""
+
+    def __init__(self, **config):
+        self.config = FlyConfig(system=SYSTEM, lost_after_s=1.0, **config)
+        self.system, self.last_phase = SYSTEM, zenoh_link.PHASE_FLYING
+        self.ids = [1, 2, 3]
+        self.links = Vehicles()
+        self.autopilots = {vid: PX4() for vid in self.ids}
+        self.full_ctrl = Controller(SYSTEM)
+        self.ctrl = self.full_ctrl.degraded([1])
+        self.lost, self.autopilot_hold, self.hold_confirmed = {2}, [1, 3], {1, 3}
+        self.lost_force = np.zeros((1, 3))
+        self.back_since, self.back_reported, self.rejoin, self.rejoins_given_up = {}, set(), None, 0
+        self.return_requested = self.ending = False
+        self.disarm_at = None
+        self.ahead = "prepared"
+        self.stand = np.array([0.0, 4.2, -0.5])
+        self.held_at = np.array([0.95, -4.1, -0.54])
+        self.estimate = (11.0, SimpleNamespace(x0=self.held_at, R0=np.eye(3)))
+        self.trajectory = Hover(position=tuple(self.held_at + 0.3))  # the payload law's hold, not where it hangs
+        self.lost_events = [dict(vehicles=[2], at_s=5.0, remaining=[1, 3])]
+        self.counts = dict(hold_commands=0, rejoin_commands=0)
+        self.hold_commanded_at = {}
+        self.events: list[tuple] = []
+
+    def _say(self, t, text, error=False):
+        self.events.append((round(t, 3), text))
+
+    def fly(self, until_s: float, silent=(), t0: float = 11.0):
+        """Control cycles from ``t0``: the lost vehicle's telemetry fresh, or stale for those in ``silent``."""
+        t = t0
+        while t < until_s:
+            ages = {f"vehicle {vid}": (5.0 if vid in silent else 0.0) for vid in self.ids}
+            self._check_lost(t, ages)
+            self._check_rejoin(t, ages)
+            t = round(t + PERIOD_S, 6)
+        return t
+
+
+def test_the_rejoin_commands_hold_then_streams_the_full_law_then_offboard_for_all_and_returns_home():
+    loop = Loop()
+    loop.fly(11.0 + REJOIN_AFTER_S)
+    assert loop.links.sent == [] and loop.rejoin is None  # back, but not for long enough yet
+    loop.fly(12.0 + 0.1, t0=12.0)
+    assert loop.links.sent == [(2, (PX4_AUTO, PX4_AUTO_LOITER))]  # the one that came back first
+    assert loop.lost == {2} and loop.ctrl.lost == (1,)  # nothing streamed to it before its Hold is its own
+    loop.fly(12.25, t0=12.1)
+    assert loop.rejoin.step == "prestream"
+    assert loop.lost == set() and loop.ctrl is loop.full_ctrl and loop.lost_force is None and loop.ahead is None
+    assert loop.trajectory == Hover(position=tuple(loop.held_at), yaw_rad=0.0)  # held where it is, not at the hold
+    assert loop.links.sent == [(2, (PX4_AUTO, PX4_AUTO_LOITER))]
+    t = loop.fly(12.2 + PRESTREAM_S + 0.02, t0=12.25)
+    assert sorted(loop.links.sent[1:]) == [(1, (PX4_OFFBOARD, 0)), (2, (PX4_OFFBOARD, 0)), (3, (PX4_OFFBOARD, 0))]
+    assert loop.rejoin is None and loop.autopilot_hold == [] and loop.ending  # all in OFFBOARD: the return
+    distance = np.linalg.norm(loop.held_at - loop.stand)
+    duration = loop.disarm_at - loop.config.hold_s - loop.lost_events[0]["rejoined_at_s"]
+    assert duration == pytest.approx(2.4609375 * distance / 1.5)  # the move's peak speed 1.5 m/s
+    np.testing.assert_allclose(loop.trajectory.at(t + duration).position, loop.stand, atol=1e-9)
+    np.testing.assert_allclose(loop.trajectory.at(t).position, loop.held_at, atol=1e-9)
+    assert loop.lost_events[0]["rejoin_commands"] == 4 and "rejoin_given_up" not in loop.lost_events[0]
+
+
+def test_a_refused_offboard_is_reported_resent_and_the_rejoin_given_up_with_hold_for_all_and_never_tried_again():
+    loop = Loop()
+    loop.links.refuse[3] = mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # "Switching to Offboard is currently not available"
+    offboard_at = 12.0 + 0.2 + PRESTREAM_S
+    loop.fly(offboard_at + REJOIN_GIVE_UP_S + 0.1)
+    refusals = [text for _, text in loop.events if "refused" in text]
+    assert refusals == ["vehicle 3: mode command refused in rejoin step 'offboard': temporarily rejected"]
+    to_3 = [mode for vid, mode in loop.links.sent if vid == 3]
+    assert to_3.count((PX4_OFFBOARD, 0)) == pytest.approx(REJOIN_GIVE_UP_S / 0.5, abs=1)  # resent every 0.5 s
+    assert to_3[-1] == (PX4_AUTO, PX4_AUTO_LOITER)  # given up: back to Hold, every vehicle
+    assert {vid for vid, mode in loop.links.sent[-3:]} == {1, 2, 3}
+    assert all(loop.links.vehicles[vid].custom_mode == HOLD for vid in (1, 2, 3))
+    assert loop.lost == {2} and loop.ctrl.lost == (1,) and loop.autopilot_hold == [1, 3] and not loop.ending
+    assert "not confirmed" in loop.lost_events[0]["rejoin_given_up"]
+    sent = len(loop.links.sent)
+    loop.fly(30.0, t0=20.0)  # the link still up: one try a flight
+    assert loop.rejoin is None and len(loop.links.sent) == sent
+
+
+def test_a_vehicle_silent_again_before_the_stream_gives_the_rejoin_up_with_nothing_changed():
+    loop = Loop()
+    loop.links.refused_modes = set()
+    loop.fly(12.1)  # Hold commanded to vehicle 2
+    loop.fly(12.15, t0=12.1, silent={2})
+    assert loop.rejoin is None and loop.lost == {2} and loop.autopilot_hold == [1, 3] and loop.ctrl.lost == (1,)
+    assert loop.links.sent == [(2, (PX4_AUTO, PX4_AUTO_LOITER))]  # no Hold to all: nobody left it
+    assert "silent again" in loop.lost_events[0]["rejoin_given_up"]
+
+
+def test_a_vehicle_silent_again_in_offboard_is_lost_again_and_the_others_handed_to_hold():
+    loop = Loop()
+    loop.links.refuse[3] = mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # the OFFBOARD step stays open
+    t = loop.fly(12.8)
+    loop.fly(t + 1.1, t0=t, silent={2})
+    assert loop.rejoin is None and loop.lost == {2} and loop.autopilot_hold == [1, 3]
+    assert len(loop.lost_events) == 2 and loop.lost_events[1]["vehicles"] == [2]
+    assert loop.links.sent[-2:] == [(1, (PX4_AUTO, PX4_AUTO_LOITER)), (3, (PX4_AUTO, PX4_AUTO_LOITER))]
+
+
+@pytest.mark.parametrize("why", ["no_rejoin", "interrupted"])
+def test_no_rejoin_with_no_rejoin_or_after_ctrl_c(why):
+    loop = Loop(rejoin=why != "no_rejoin")
+    loop.return_requested = why == "interrupted"
+    loop.fly(20.0)
+    assert loop.links.sent == [] and loop.rejoin is None and loop.lost == {2}
