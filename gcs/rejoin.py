@@ -5,11 +5,13 @@ one by its offboard failsafe, the others by command. When the lost vehicle's tel
 for ``REJOIN_AFTER_S`` without a break, the ground controller takes them back, each step confirmed by
 the vehicles before the next:
 
-1. **Hold commanded to the vehicle that came back** (its ACCEPTED ACK). Its Hold is the failsafe's, and
-   the failsafe clears as soon as the offboard signal is back (``Failsafe::checkModeFallback``, the
-   WhenConditionClears of PX4-Autopilot ``src/modules/commander/failsafe/failsafe.cpp``; measured on the
-   firmware, docs/ground_controller_on_autopilots.md): the first setpoint it got would take it alone
-   to OFFBOARD while the others still hold their positions. A commanded Hold is the user's intention
+1. **Hold commanded to the vehicle that came back** (its ACCEPTED ACK). Its Hold is the failsafe's: the
+   mode fallback's action (``Failsafe::checkModeFallback``, PX4-Autopilot
+   ``src/modules/commander/failsafe/failsafe.cpp``) keeps ``ActionOptions``' default clear condition,
+   WhenConditionClears (``framework.h``), so ``FailsafeBase::removeAction`` (``framework.cpp``) drops it
+   as soon as the offboard signal is back, and the first setpoint it got would take it alone to
+   OFFBOARD while the others still hold their positions (seen on the emulated profile without this
+   step: tests/test_faults.py). A commanded Hold is the user's intention
    (``UserModeIntention::change``) and stays.
 2. **The full law streamed to all**, for the payload held where it is (its measured position and
    heading), for ``PRESTREAM_S``: PX4 takes OFFBOARD only with the offboard signal
