@@ -20,7 +20,7 @@ from gcs.flight import ConnectionTimeout, FlyConfig
 from gcs.ground_station import fly
 from gcs.report import read_recording, summarize_recording
 from protocol import zenoh_link
-from protocol.mavlink_link import GUIDED_NOGPS, attitude_target, mavlink
+from protocol.mavlink_link import GUIDED_NOGPS, PX4_AUTO, PX4_AUTO_LOITER, attitude_target, mavlink, px4_custom_mode
 from protocol.system import load_system
 
 from .sitl_helpers import connect, pump, pump_until, real_time_priority, running_plant, tlog_stamps
@@ -383,6 +383,21 @@ def test_a_mixed_fleet_runs_each_vehicle_as_its_autopilot(tmp_path):
     assert stats["vehicles"][2]["nav_state"] == [4, 3]  # PX4 refused main mode 20: still AUTO_LOITER
 
 
+def _wait_for_flight_time(plant, proc: subprocess.Popen, flight_time_s: float) -> None:
+    """Until the plant's payload samples say it has flown ``flight_time_s``, with ``proc`` (gcs fly) still running."""
+    with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
+        sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.01)
+            sub.poll()
+            if sub.payload is not None and sub.payload.header.phase == zenoh_link.PHASE_FLYING \
+                    and sub.payload.header.flight_time > flight_time_s:
+                break
+        sub.close()
+    assert proc.poll() is None, "\n".join(proc.communicate())[-3000:]  # its outcome is on stdout
+
+
 def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not_needed(tmp_path):
     """Ctrl-C in flight ends the trajectory there and flies the payload back to its stand (disarming
     in the air would drop it); the plant reports it landed, not crashed."""
@@ -395,17 +410,7 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
         proc = subprocess.Popen(real_time_priority(fly_cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         try:
-            with zenoh.open(zenoh_link.session_config(connect=[plant.zenoh_endpoint])) as session:
-                sub = zenoh_link.PlantStateSubscriber(session, zenoh_link.DEFAULT_PREFIX, 3)
-                deadline = time.monotonic() + 90
-                while time.monotonic() < deadline and proc.poll() is None:
-                    time.sleep(0.01)
-                    sub.poll()
-                    if sub.payload is not None and sub.payload.header.phase == zenoh_link.PHASE_FLYING \
-                            and sub.payload.header.flight_time > 3.0:
-                        break
-                sub.close()
-            assert proc.poll() is None, "\n".join(proc.communicate())[-3000:]  # its outcome is on stdout
+            _wait_for_flight_time(plant, proc, 3.0)
             proc.send_signal(signal.SIGINT)
             out, err = proc.communicate(timeout=60)
         finally:
@@ -429,3 +434,31 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
     assert recording.flight["outcome"] == "landed" and len(recording.log.t) > 3 * 200
     assert summarize_recording(recording)["setpoints_sent"] == summary["setpoints_sent"]
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".tlog") == []
+
+
+def test_ctrl_c_with_the_vehicles_in_px4s_hold_ends_the_flight_held_and_disarms_nobody(tmp_path):
+    """Three emulated PX4s in lockstep, vehicle 2 silent from 4 s for good: lost at 5 s (--lost-after 1),
+    the two left handed to PX4's Hold (gcs.lost_vehicles). Ctrl-C then neither lands (the payload law
+    cannot fly two PX4s) nor disarms in the air: the flight ends "held", the three left armed in Hold."""
+    with running_plant(tmp_path, "--system", "lee2014_px4", "--lockstep", "--impair", "v2.blackout=4+100",
+                       "--initial-position", "0", "4.2", "-0.5", bind_ground_station=False) as plant:
+        fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--system", "lee2014_px4", "--lockstep", "--bind",
+                   f"127.0.0.1:{plant.gcs_port}", "--zenoh-connect", plant.zenoh_endpoint, "--duration", "60",
+                   "--lost-after", "1", "-q", "--summary", str(tmp_path / "fly.json")]
+        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            _wait_for_flight_time(plant, proc, 7.0)  # 2 s after the loss and the Hold commands
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        stats = plant.stop()
+    assert "interrupted: the vehicles stay in their autopilots' hold" in err, err[-3000:]
+    assert "disarming now" not in err and "returning to the stand" not in err, err[-3000:]
+    summary = json.loads((tmp_path / "fly.json").read_text())
+    assert summary["outcome"] == "held", summary["input_events"]
+    [lost] = summary["lost_vehicles"]
+    assert lost["vehicles"] == [2] and lost["in_hold_at_end"] == {"1": True, "3": True}, lost
+    hold = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
+    assert stats["outcome"] == "running" and [(v["mode"], v["armed"]) for v in stats["vehicles"]] == [(hold, True)] * 3
