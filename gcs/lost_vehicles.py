@@ -85,9 +85,11 @@ class LostVehicleHold:
         bring the payload anywhere but under the anchor. The vehicles' own position controllers,
         all in the same Hold, held it in every trial. The setpoint stream goes on (PX4 flies it only
         in OFFBOARD; in lockstep the plant's clock counts on it); the flight then ends "held"."""
-        # Only in flight, before the end sequence (whose disarm may be out already), and only where the
-        # lost vehicles are such an anchor too (their failsafe that hold: checked on PX4 only).
-        if (not remaining or self.ending or self.last_phase != zenoh_link.PHASE_FLYING
+        # Only in flight, before the end sequence's disarm (a return to the stand on the degraded law
+        # crashes as any of its holds does: a PX4 cut 1 s into the return, lost at 2 s, crashed 3.8 s after), and only
+        # where the lost vehicles are such an anchor too (their failsafe that hold: checked on PX4 only).
+        disarm_sent = self.ending and self.disarm_at is None
+        if (not remaining or disarm_sent or self.last_phase != zenoh_link.PHASE_FLYING
                 or any(getattr(self.autopilots.get(v), "hold_mode", None) is None for v in self.ids)):
             return False
         self.autopilot_hold = list(remaining)

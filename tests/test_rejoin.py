@@ -165,3 +165,22 @@ def test_no_rejoin_with_no_rejoin_or_after_ctrl_c(why):
     loop.return_requested = why == "interrupted"
     loop.fly(20.0)
     assert loop.links.sent == [] and loop.rejoin is None and loop.lost == {2}
+
+
+@pytest.mark.parametrize("disarm_sent", [False, True])
+def test_a_px4_lost_in_the_return_hands_the_others_to_hold_unless_the_disarm_is_out(disarm_sent):
+    """On the degraded law the return crashes as any of its holds does (emulated px4, 6 s figure-eight, vehicle 2
+    cut 1 s into the return and lost at 8.0 s: crashed at 11.8 s; handed over: held, 2026-12-25). Once the
+    disarm is sent there is nothing to hand over."""
+    loop = Loop()
+    loop.lost, loop.autopilot_hold, loop.hold_confirmed, loop.lost_events = set(), [], set(), []
+    loop.ctrl = loop.full_ctrl
+    loop.ending, loop.disarm_at = True, (None if disarm_sent else 11.0)
+    loop.fly(8.1, t0=8.0, silent={2})
+    [lost] = loop.lost_events
+    assert lost["vehicles"] == [2] and loop.ctrl.lost == (1,)
+    if disarm_sent:
+        assert loop.links.sent == [] and loop.autopilot_hold == [] and lost["action"].startswith("none")
+    else:
+        assert sorted(loop.links.sent) == [(1, (PX4_AUTO, PX4_AUTO_LOITER)), (3, (PX4_AUTO, PX4_AUTO_LOITER))]
+        assert loop.autopilot_hold == [1, 3] and "handed to their autopilots' hold" in lost["action"]
