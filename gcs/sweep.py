@@ -53,6 +53,15 @@ def _cell(args) -> dict:
                 rms_m=rms if summary["outcome"] == "landed" else None)
 
 
+def cell_label(outcome: str, rms_m: float | None) -> str:
+    """What a cell of the map says: its RMS in cm where it landed, else how the flight ended."""
+    if rms_m is not None:
+        return f"{rms_m * 100:.2f}"
+    if outcome.startswith("error"):
+        return "no set-up"  # its set-up (arming, mode, streams) never got through: it did not fly at all
+    return {"crashed": "crash"}.get(outcome, outcome)  # "held" (in the autopilots' hold), "timeout", ...
+
+
 def margins(cells: list[dict], config: SweepConfig) -> dict:
     """For each compensation setting and loss rate, the largest delay whose cell and all smaller
     delays' cells landed within the threshold (None where even the smallest fails)."""
@@ -91,9 +100,7 @@ def plot_map(cells: list[dict], config: SweepConfig, path: Path) -> None:
                 value = grid[i, j]
                 outcome = next(c["outcome"] for c in cells if c["compensated"] == compensate
                                and c["loss_pct"] == loss and c["delay_ms"] == delay)
-                # a cell whose set-up (arming, mode, streams) never got through did not fly at all
-                text = ("no set-up" if outcome.startswith("error") else "crash") if np.isnan(value) \
-                    else f"{value * 100:.2f}"
+                text = cell_label(outcome, None if np.isnan(value) else float(value))
                 ax.text(j, i, text, ha="center", va="center", fontsize=8,
                         color="red" if np.isnan(value) or value > config.threshold_m else "white")
         ax.set_xticks(range(len(config.delays_ms)), [str(d) for d in config.delays_ms])

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from gcs.sweep import SweepConfig, margins, run_sweep
+from gcs.sweep import SweepConfig, cell_label, margins, run_sweep
 
 
 def _cell(d, l, c, rms):
@@ -22,6 +22,13 @@ def test_margin_is_the_largest_delay_below_which_every_cell_stays_within_the_thr
     m = margins(cells, config)
     assert m["with_compensation"] == {"0%": 40, "30%": 0}  # a crash at 20 ms ends the margin even if 40 ms flew
     assert m["without_compensation"] == {"0%": 0, "30%": None}
+
+
+def test_a_cell_says_its_rms_or_how_its_flight_ended():
+    assert cell_label("landed", 0.001234) == "0.12"
+    assert cell_label("crashed", None) == "crash"
+    assert cell_label("held", None) == "held"  # a lost PX4's flight ends in the autopilots' hold: no crash
+    assert cell_label("error: vehicle 2 refused to arm", None) == "no set-up"
 
 
 def test_a_small_sweep_in_parallel_gives_the_map_of_a_serial_one(tmp_path):
