@@ -107,6 +107,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.autopilot_hold: list[int] = []  # vehicles handed to their autopilots' own hold (gcs.lost_vehicles)
         self.hold_commanded_at: dict[int, float] = {}  # flight time of each one's last mode command
         self.hold_confirmed: set[int] = set()  # those whose HEARTBEAT has shown the hold
+        self.hold_first_sent_ns: dict[int, int] = {}  # monotonic ns of each one's first mode command (its ACKs after)
+        self.hold_refusals: set[int] = set()  # those whose refusal of the hold was reported
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
         self.back_since: dict[int, float] = {}  # lost vehicle id -> flight time its telemetry came back (gcs.rejoin)

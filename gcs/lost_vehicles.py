@@ -10,6 +10,8 @@ A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from protocol import zenoh_link
@@ -98,6 +100,7 @@ class LostVehicleHold:
         return True
 
     def _command_hold(self, t: float, vid: int) -> None:
+        self.hold_first_sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: its ACK may come at once
         self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                 *self.autopilots[vid].hold_mode)
         self.hold_commanded_at[vid] = t
@@ -111,6 +114,11 @@ class LostVehicleHold:
         for vid in self.autopilot_hold:
             if vid in self.hold_confirmed:
                 continue
+            ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+            if (ack is not None and ack[0] != mavlink.MAV_RESULT_ACCEPTED and vid not in self.hold_refusals
+                    and ack[1] >= self.hold_first_sent_ns.get(vid, 0)):
+                self.hold_refusals.add(vid)  # said once; the command is resent all the same
+                self._say(t, f"vehicle {vid} refused Hold: {self.links.refusal(vid, ack[0])}", error=True)
             if self.autopilots[vid].in_hold(self.links.vehicles[vid]):
                 self.hold_confirmed.add(vid)
             elif t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:

@@ -80,7 +80,7 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
         self.trajectory = Hover(position=tuple(self.held_at + 0.3))  # the payload law's hold, not where it hangs
         self.lost_events = [dict(vehicles=[2], at_s=5.0, remaining=[1, 3])]
         self.counts = dict(hold_commands=0, rejoin_commands=0)
-        self.hold_commanded_at = {}
+        self.hold_commanded_at, self.hold_first_sent_ns, self.hold_refusals = {}, {}, set()
         self.events: list[tuple] = []
 
     def _say(self, t, text, error=False):
@@ -184,3 +184,18 @@ def test_a_px4_lost_in_the_return_hands_the_others_to_hold_unless_the_disarm_is_
     else:
         assert sorted(loop.links.sent) == [(1, (PX4_AUTO, PX4_AUTO_LOITER)), (3, (PX4_AUTO, PX4_AUTO_LOITER))]
         assert loop.autopilot_hold == [1, 3] and "handed to their autopilots' hold" in lost["action"]
+
+
+def test_a_refused_hold_is_reported_once_and_resent():
+    loop = Loop()
+    loop.lost, loop.autopilot_hold, loop.hold_confirmed, loop.lost_events = set(), [], set(), []
+    loop.ctrl = loop.full_ctrl
+    for v in loop.links.vehicles.values():
+        v.custom_mode = OFFBOARD
+    loop.links.refuse[3], loop.links.refused_modes = mavlink.MAV_RESULT_DENIED, {(PX4_AUTO, PX4_AUTO_LOITER)}
+    t = loop.fly(6.01, t0=6.0, silent={2})  # lost at once (5 s silent), 1 and 3 commanded Hold
+    for _ in range(400):  # 2 s of cycles handing them over
+        loop._keep_handing_to_hold(t)
+        t = round(t + PERIOD_S, 6)
+    assert [text for _, text in loop.events if "refused" in text] == ["vehicle 3 refused Hold: denied"]
+    assert loop.hold_confirmed == {1} and [vid for vid, _ in loop.links.sent].count(3) == 5  # every 0.5 s
