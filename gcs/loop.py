@@ -91,6 +91,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + self.vehicle_names)
         self.ending = False
         self.return_requested = False  # Ctrl-C once: end the trajectory now and land (see run)
+        self.end_held_requested = False  # Ctrl-C with vehicles in their autopilots' hold: end the flight "held"
         self.disarm_at = None
         self.rows = []
         self.last_payload_seq = -1
@@ -142,16 +143,20 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
                 outcome = self._fly()
             except KeyboardInterrupt:
                 if self.autopilot_hold:
-                    self.return_requested = True  # _fly ends "held" at its next cycle
+                    self.end_held_requested = True  # _fly ends "held" at its next cycle
                     log.warning("interrupted: the vehicles stay in their autopilots' hold, armed, in the air")
                 elif self.last_phase != zenoh_link.PHASE_FLYING:
                     outcome = "interrupted"
                     log.warning("interrupted before take-off: disarming now (the payload is on its stand)")
                     self._disarm_all()
-                elif self.return_requested or self.ending:
+                elif self.return_requested:
                     outcome = "interrupted"
                     log.warning("interrupted again: disarming now, where the vehicles are")
                     self._disarm_all()
+                elif self.ending:  # the return began at the trajectory's end (or a rejoin's): go on with it
+                    self.return_requested = True
+                    log.warning("interrupted: already flying the payload back to its stand and landing "
+                                "(Ctrl-C again: disarm now)")
                 else:
                     self.return_requested = True
                     log.warning("interrupted: flying the payload back to its stand and landing "
@@ -234,11 +239,11 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
                 # Their autopilots hold them; nothing brings the payload back to its stand or lands it
                 # unless the lost vehicle's link comes back (gcs.rejoin). The flight ends when it would
                 # have (or on Ctrl-C), nobody disarmed; a rejoin under way is finished or given up first.
-                if self.return_requested and self.rejoin is not None:
+                if self.end_held_requested and self.rejoin is not None:
                     self._give_up_rejoin(t, "interrupted")
                 if self.rejoin is None:
                     self._keep_handing_to_hold(t)
-                if self.rejoin is None and (self.return_requested or t >= self.config.duration_s
+                if self.rejoin is None and (self.end_held_requested or t >= self.config.duration_s
                                             + self.config.return_s + self.config.hold_s):
                     held = {str(vid): self.autopilots[vid].in_hold(self.links.vehicles[vid]) for vid in self.autopilot_hold}
                     self.lost_events[-1].update(in_hold_at_end=held, hold_commands=self.counts["hold_commands"])

@@ -28,7 +28,8 @@ again after step 2 is lost again, as the first time.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
 ``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``autopilot_hold``, ``hold_confirmed``, ``estimate``,
-``trajectory``, ``stand``, ``lost_events``, ``counts``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
+``trajectory``, ``stand``, ``lost_events``, ``counts``, ``end_held_requested``, ``_command_hold``,
+``_return_to_stand`` and ``_say``.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ class LostVehicleRejoin:
 
     def _check_rejoin(self, t: float, ages: dict) -> None:
         """Watch the lost vehicles' telemetry and move the rejoin on by a step when its condition is met."""
-        if (not self.config.rejoin or not self.autopilot_hold or self.return_requested or self.rejoins_given_up
+        if (not self.config.rejoin or not self.autopilot_hold or self.end_held_requested or self.rejoins_given_up
                 or any(getattr(self.autopilots.get(v), "flying_mode", None) is None for v in self.ids)):
             return  # one try a flight: given up, the vehicles stay in their hold
         for vid in self.lost:

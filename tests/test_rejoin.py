@@ -71,7 +71,7 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
         self.lost, self.autopilot_hold, self.hold_confirmed = {2}, [1, 3], {1, 3}
         self.lost_force = np.zeros((1, 3))
         self.back_since, self.back_reported, self.rejoin, self.rejoins_given_up = {}, set(), None, 0
-        self.return_requested = self.ending = False
+        self.return_requested = self.end_held_requested = self.ending = False
         self.disarm_at = None
         self.ahead = "prepared"
         self.stand = np.array([0.0, 4.2, -0.5])
@@ -162,7 +162,7 @@ def test_a_vehicle_silent_again_in_offboard_is_lost_again_and_the_others_handed_
 @pytest.mark.parametrize("why", ["no_rejoin", "interrupted"])
 def test_no_rejoin_with_no_rejoin_or_after_ctrl_c(why):
     loop = Loop(rejoin=why != "no_rejoin")
-    loop.return_requested = why == "interrupted"
+    loop.end_held_requested = why == "interrupted"
     loop.fly(20.0)
     assert loop.links.sent == [] and loop.rejoin is None and loop.lost == {2}
 

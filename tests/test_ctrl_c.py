@@ -1,0 +1,46 @@
+"""What Ctrl-C does, by the flight's state (gcs.loop.FlightLoop.run), without a flight: README "gcs fly"
+says once in flight returns to the stand and lands, twice (or once before take-off) disarms at once,
+and with the vehicles in their autopilots' hold ends the flight "held". The flights: tests/test_sitl.py."""
+
+from __future__ import annotations
+
+import pytest
+
+from gcs.loop import FlightLoop
+from protocol import zenoh_link
+
+
+class Interrupted(FlightLoop):
+    """FlightLoop.run with its control loop replaced: Ctrl-C ``presses`` times, then the plant's "landed"."""
+
+    def __init__(self, presses: int, phase=zenoh_link.PHASE_FLYING, ending=False, autopilot_hold=()):
+        self.config = type("Config", (), {"progress": False})()
+        self.last_phase, self.ending, self.autopilot_hold = phase, ending, list(autopilot_hold)
+        self.return_requested = self.end_held_requested = False
+        self.presses, self.disarms = presses, 0
+
+    def _fly(self):
+        if self.presses:
+            self.presses -= 1
+            raise KeyboardInterrupt
+        return "held" if self.end_held_requested else "landed"
+
+    def _disarm_all(self):
+        self.disarms += 1
+
+    def _result(self, outcome):
+        return outcome
+
+
+@pytest.mark.parametrize("presses, state, outcome, disarms, return_requested", [
+    (1, dict(phase=zenoh_link.PHASE_HELD), "interrupted", 1, False),  # on the stand: disarm
+    (1, {}, "landed", 0, True),  # in flight: the return, then the landing
+    (2, {}, "interrupted", 1, True),  # twice: disarm where they are
+    (1, dict(ending=True), "landed", 0, True),  # in the return already begun: go on with it (it disarmed here before)
+    (2, dict(ending=True), "interrupted", 1, True),
+    (1, dict(autopilot_hold=[1, 3]), "held", 0, False),  # in the autopilots' hold: end "held", nobody disarmed
+])
+def test_ctrl_c_by_the_flights_state(presses, state, outcome, disarms, return_requested):
+    loop = Interrupted(presses, **state)
+    assert loop.run() == outcome
+    assert loop.disarms == disarms and loop.return_requested == return_requested
