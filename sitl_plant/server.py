@@ -85,14 +85,19 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self.fleets, self.vehicles = make_fleets(s, vehicle_clocks(n, config.clock_seed), config.telemetry_rate_hz,
                                                  config.setpoint_timeout_s, skip=on_firmware)
         self.firmware_fleets: list[FirmwareFleet] = []
-        for kind in sorted({spec.kind for spec in firmware if spec is not None}):
-            specs = [(i, spec) for i, spec in enumerate(firmware) if spec is not None and spec.kind == kind]
-            paths = {spec.path for _, spec in specs}
-            if len(paths) > 1:
-                raise ValueError(f"firmware: one {kind} build per plant, got {sorted(map(str, paths))}")
-            fleet = FIRMWARE_FLEETS[kind]([i for i, _ in specs], s, paths.pop(), config.firmware_dir, self.dt,
-                                          seed=config.clock_seed)
-            self.firmware_fleets.append(fleet)
+        try:
+            for kind in sorted({spec.kind for spec in firmware if spec is not None}):
+                specs = [(i, spec) for i, spec in enumerate(firmware) if spec is not None and spec.kind == kind]
+                paths = {spec.path for _, spec in specs}
+                if len(paths) > 1:
+                    raise ValueError(f"firmware: one {kind} build per plant, got {sorted(map(str, paths))}")
+                self.firmware_fleets.append(FIRMWARE_FLEETS[kind]([i for i, _ in specs], s, paths.pop(),
+                                                                  config.firmware_dir, self.dt, seed=config.clock_seed))
+        except BaseException:  # the plant never runs: the fleets made so far close their sockets and folders
+            for fleet in self.firmware_fleets:
+                fleet.close()
+            raise
+        for fleet in self.firmware_fleets:
             self.fleets.append(fleet)
             for autopilot in fleet.autopilots:
                 self.vehicles[autopilot.index] = autopilot

@@ -130,3 +130,32 @@ def test_firmware_option(tmp_path):
         parse_firmware("emulated,emulated", 3)
     with pytest.raises(ValueError, match="expected ardupilot"):
         parse_firmware("betaflight", 3)
+
+
+def test_a_px4_simulator_port_taken_leaves_no_work_folder_or_socket_behind(system, tmp_path, monkeypatch):
+    """PX4's simulator_mavlink port is fixed (4560 + instance): held by another run, the fleet cannot be
+    made (PortInUseError, by name), and what it had made (its mkdtemp folder, its telemetry sockets,
+    the first instance's listener) goes with it."""
+    import socket
+    import tempfile
+
+    from protocol.mavlink_link import PortInUseError
+    from sitl_plant.firmware.fleets import PX4FirmwareFleet
+    from sitl_plant.firmware.px4_simulator import SIMULATOR_PORT
+
+    taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        taken.bind(("127.0.0.1", SIMULATOR_PORT + 1))  # the second instance's
+    except OSError:
+        taken.close()
+        pytest.skip(f"TCP {SIMULATOR_PORT + 1} is in use here already")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    try:
+        with pytest.raises(PortInUseError, match=f"127.0.0.1:{SIMULATOR_PORT + 1}"):
+            PX4FirmwareFleet([0, 1, 2], system, tmp_path / "px4", None, 0.001)
+        assert list(tmp_path.iterdir()) == []  # the px4-* work folder removed
+        free = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        free.bind(("127.0.0.1", SIMULATOR_PORT))  # the first instance's listener was closed
+        free.close()
+    finally:
+        taken.close()

@@ -341,6 +341,18 @@ class FirmwareFleet(Fleet):
                               "dead": r in self.dead, "clock_at_plant_zero_us": int(self.base_us[r])}
                              for r, a in enumerate(self.autopilots)]}
 
+    def _make_links(self, make) -> None:
+        """``self.links``: each row's physics link, ``make(row)``. If one cannot be made (its port taken:
+        PortInUseError) the ones made so far are closed and the work folder removed before the error goes
+        on: the plant never started, and nothing else would."""
+        self.links = []
+        try:
+            for row in range(len(self.autopilots)):
+                self.links.append(make(row))
+        except BaseException:
+            self.close()
+            raise
+
     def close(self) -> None:
         processes.stop(self.processes)
         for sock in self.telemetry:
@@ -362,7 +374,7 @@ class ArduPilotFirmwareFleet(FirmwareFleet):
 
     def __init__(self, indices, system, path, workroot, dt, seed: int = 0):
         super().__init__(indices, system, path, workroot, dt)
-        self.links = [JsonLink() for _ in indices]
+        self._make_links(lambda row: JsonLink())
 
     def parameter_file(self, row: int) -> Path:
         """This vehicle's parameters (:func:`.tuning.ardupilot_parameters`), written to its directory."""
@@ -444,7 +456,7 @@ class PX4FirmwareFleet(FirmwareFleet):
 
     def __init__(self, indices, system, path, workroot, dt, seed: int = 0):
         super().__init__(indices, system, path, workroot, dt)
-        self.links = [SimulatorLink(row, int(system.vehicle_ids[i]), seed) for row, i in enumerate(indices)]
+        self._make_links(lambda row: SimulatorLink(row, int(system.vehicle_ids[indices[row]]), seed))
         self._answering = [False] * len(indices)  # PX4 has begun answering each HIL_SENSOR (its lockstep)
         self._sensor_count = np.zeros(len(indices), dtype=np.int64)
 
