@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--max-input-age", type=float, default=1.5, metavar="S",
                        help="no setpoint is computed from data older than this (default 1.5)")
     fly_p.add_argument("--lost-after", type=float, default=3.0, metavar="S",
-                       help="a vehicle silent this long is lost for good: rank check and hold (default 3)")
+                       help="a vehicle silent this long is lost: rank check and hold (default 3; see --no-rejoin)")
     fly_p.add_argument("--no-rejoin", action="store_true",
                        help="vehicles handed to their autopilots' Hold after a loss stay there when the lost one's "
                             "link comes back (default: all are taken back to OFFBOARD and the payload is landed)")

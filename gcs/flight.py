@@ -54,7 +54,7 @@ class FlyConfig:
     input_wait_s: float = 0.004    # how long a cycle waits for the rest of a tick's inputs (under a 5 ms period)
     attitude_wait_s: float | None = None  # the same for the vehicles' attitudes once links and payload are in
                                           # (None: input_wait_s); see _complete_tick
-    lost_after_s: float = 3.0      # a vehicle silent this long is lost for good: hold (see FlightLoop._check_lost)
+    lost_after_s: float = 3.0      # a vehicle silent this long is lost: hold (see FlightLoop._check_lost)
     rejoin: bool = True            # vehicles held by their autopilots taken back when the lost one's link returns (gcs.rejoin)
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming

@@ -11,7 +11,8 @@ At the end of the trajectory (or on Ctrl-C) the payload is flown back to where i
 started with a smooth point-to-point move, held there, and the vehicles are
 disarmed over the stand.
 
-A vehicle whose telemetry stays away longer than ``lost_after_s`` is lost for good:
+A vehicle whose telemetry stays away longer than ``lost_after_s`` is lost
+(for the rest of the flight, unless it is a PX4 whose link comes back: :mod:`.rejoin`):
 it gets no more setpoints (its own failsafe flies it), the rank of P over the
 vehicles left is checked and reported, and the payload is brought smoothly to a
 stop and held where it is; where every vehicle is a PX4, by their own Hold, and the
@@ -46,7 +47,7 @@ from .flight import ConnectionTimeout, FlightResult, FlyConfig
 from .input_wait import CLOCK_TOLERANCE_MS, InputWaiting
 from .inputs import InputHealth, links_from_vehicles, reference_now
 from .landing import EndSequence
-from .lost_vehicles import LostVehicleHold
+from .lost_vehicles import HELD_END_AFTER_S, LostVehicleHold
 from .metrics import FlightLog
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict, whole_ticks
@@ -104,12 +105,13 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.estimate = None  # (flight time, state) last used, the base of predictions through input gaps
         self.in_gap = False  # the last cycle had no payload sample
         self.next_progress = 0.0
-        self.lost: set[int] = set()  # vehicle ids lost for good this flight
+        self.lost: set[int] = set()  # vehicle ids lost (for the rest of the flight, but for a PX4 rejoin: gcs.rejoin)
         self.autopilot_hold: list[int] = []  # vehicles handed to their autopilots' own hold (gcs.lost_vehicles)
         self.hold_commanded_at: dict[int, float] = {}  # flight time of each one's last mode command
         self.hold_confirmed: set[int] = set()  # those whose HEARTBEAT has shown the hold
         self.hold_first_sent_ns: dict[int, int] = {}  # monotonic ns of each one's first mode command (its ACKs after)
         self.hold_refusals: set[int] = set()  # those whose refusal of the hold was reported
+        self.handed_at = 0.0  # flight time of the last handover to the autopilots' hold
         self.lost_events: list[dict] = []
         self.back_reported: set[int] = set()
         self.back_since: dict[int, float] = {}  # lost vehicle id -> flight time its telemetry came back (gcs.rejoin)
@@ -238,14 +240,18 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
             if self.autopilot_hold:
                 # Their autopilots hold them; nothing brings the payload back to its stand or lands it
                 # unless the lost vehicle's link comes back (gcs.rejoin). The flight ends when it would
-                # have (or on Ctrl-C), nobody disarmed; a rejoin under way is finished or given up first.
+                # have (or on Ctrl-C), nobody disarmed; a rejoin under way is finished or given up first,
+                # and each vehicle's hold is confirmed by its HEARTBEAT first (or HELD_END_AFTER_S has
+                # passed since the handover, its command resent meanwhile).
                 if self.end_held_requested and self.rejoin is not None:
                     self._give_up_rejoin(t, "interrupted")
                 if self.rejoin is None:
                     self._keep_handing_to_hold(t)
-                if self.rejoin is None and (self.end_held_requested or t >= self.config.duration_s
-                                            + self.config.return_s + self.config.hold_s):
-                    held = {str(vid): self.autopilots[vid].in_hold(self.links.vehicles[vid]) for vid in self.autopilot_hold}
+                confirmed = set(self.autopilot_hold) <= self.hold_confirmed or t >= self.handed_at + HELD_END_AFTER_S
+                if self.rejoin is None and confirmed and (self.end_held_requested or t >= self.config.duration_s
+                                                          + self.config.return_s + self.config.hold_s):
+                    held = {str(vid): vid in self.hold_confirmed and self.autopilots[vid].in_hold(self.links.vehicles[vid])
+                            for vid in self.autopilot_hold}
                     self.lost_events[-1].update(in_hold_at_end=held, hold_commands=self.counts["hold_commands"])
                     self._say(t, f"flight ended with vehicles {self.autopilot_hold} in their autopilots' hold "
                                  f"(HEARTBEAT shows it: {held}); they are still armed and flying", error=True)

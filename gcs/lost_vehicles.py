@@ -1,11 +1,12 @@
-"""Vehicles lost for good in flight: declared after ``lost_after_s`` of silence, rank(P) over the
+"""Vehicles lost in flight: declared after ``lost_after_s`` of silence, rank(P) over the
 vehicles left checked and reported, and the payload held: by the vehicles' own autopilots where
 each has a hold mode (PX4's Hold), else brought smoothly to rest by the payload law and held.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system``, ``ids``,
 ``autopilots``, ``links``, ``ctrl`` (replaced by the degraded controller), ``estimate``,
-``trajectory`` (replaced by the hold), ``ending``, ``period``, ``lost``, ``lost_events``,
-``back_reported``, ``autopilot_hold`` and ``_say``. README "Faults" says what it can and cannot hold.
+``trajectory`` (replaced by the hold), ``ending``, ``disarm_at``, ``period``, ``lost``, ``lost_events``,
+``back_reported``, ``autopilot_hold``, ``hold_confirmed``, ``hold_commanded_at``, ``hold_first_sent_ns``,
+``hold_refusals``, ``handed_at``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``counts`` and ``_say``. README "Faults" says what it can and cannot hold.
 """
 
 from __future__ import annotations
@@ -28,13 +29,17 @@ LOST_LINK_INTEGRAL_GAIN = 1.0
 # A vehicle handed to its autopilot's hold whose HEARTBEAT does not show it yet gets the command again
 # this often (flight time): as the set-up resends its commands (gcs.vehicles, every 0.5 s).
 HOLD_COMMAND_RESEND_S = 0.5
+# A held flight ends (at its time, or on Ctrl-C) once each vehicle's HEARTBEAT has shown the hold, or
+# this long (flight time) after the handover: four resends of the command, and HEARTBEATs at 1 Hz.
+HELD_END_AFTER_S = 2.0
 
 
 class LostVehicleHold:
     """FlightLoop's handling of lost vehicles (see the module docstring)."""
 
     def _check_lost(self, t: float, ages: dict) -> None:
-        """Declare vehicles silent for ``lost_after_s`` lost for good, and hold what is left.
+        """Declare vehicles silent for ``lost_after_s`` lost, and hold what is left (for the rest
+        of the flight, but for the rejoin of PX4s, gcs.rejoin).
 
         The lost vehicle's link still hangs on the payload and its autopilot's failsafe
         (level, hover thrust) flies it: near a hover that is close to what the controller
@@ -48,13 +53,17 @@ class LostVehicleHold:
             if ages[f"vehicle {vid}"] <= cfg.stale_after_s:
                 self.back_reported.add(vid)
                 how = ("rejoined if it stays (gcs.rejoin)" if self.config.rejoin and self.autopilot_hold
-                       else "not rejoined (lost for good this flight)")
+                       and not self.rejoins_given_up and not self.end_held_requested
+                       else "not rejoined (lost for the rest of the flight)")
                 self._say(t, f"vehicle {vid} telemetry back; {how}")
         newly = [vid for vid in self.ids if vid not in self.lost and ages[f"vehicle {vid}"] > cfg.lost_after_s]
         if not newly:
             return
         self.lost.update(newly)
-        self.rejoin = None  # a rejoin under way (gcs.rejoin) ends with a vehicle lost again
+        if self.rejoin is not None:  # a rejoin under way (gcs.rejoin) ends with a vehicle lost again
+            self.lost_events[-1].update(rejoin_given_up=f"vehicle(s) {newly} lost again")
+            self._say(t, f"rejoin ended: vehicle(s) {newly} lost again", error=True)
+            self.rejoin = None
         self.back_reported -= set(newly)
         remaining = [vid for vid in self.ids if vid not in self.lost]
         self.autopilot_hold = [vid for vid in self.autopilot_hold if vid not in self.lost]
@@ -88,16 +97,26 @@ class LostVehicleHold:
         all in the same Hold, held it in every trial. The setpoint stream goes on (PX4 flies it only
         in OFFBOARD; in lockstep the plant's clock counts on it); the flight then ends "held"."""
         # Only in flight, before the end sequence's disarm (a return to the stand on the degraded law
-        # crashes as any of its holds does: a PX4 cut 1 s into the return, lost at 2 s, crashed 3.8 s after), and only
-        # where the lost vehicles are such an anchor too (their failsafe that hold: checked on PX4 only).
+        # crashes as any of its holds does: a PX4 cut 1 s into the return, lost at 2 s, crashed 3.8 s
+        # after), and only where the lost vehicles are such an anchor too (their failsafe that hold:
+        # checked on PX4 only).
         disarm_sent = self.ending and self.disarm_at is None
         if (not remaining or disarm_sent or self.last_phase != zenoh_link.PHASE_FLYING
                 or any(getattr(self.autopilots.get(v), "hold_mode", None) is None for v in self.ids)):
             return False
-        self.autopilot_hold = list(remaining)
+        self._begin_handover(t, remaining)
         for vid in remaining:  # all of them, even one showing Hold now: PX4's failsafe Hold leaves for OFFBOARD
             self._command_hold(t, vid)  # once setpoints resume, a commanded Hold does not
         return True
+
+    def _begin_handover(self, t: float, vehicles: list[int]) -> None:
+        """``vehicles`` are handed to their autopilots' hold from now: each to be confirmed by a HEARTBEAT
+        and its refusals said afresh (a handover after a rejoin given up is a new one)."""
+        self.autopilot_hold = list(vehicles)
+        self.handed_at = t
+        self.hold_confirmed.clear()
+        self.hold_first_sent_ns.clear()
+        self.hold_refusals.clear()
 
     def _command_hold(self, t: float, vid: int) -> None:
         self.hold_first_sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: its ACK may come at once
@@ -114,14 +133,17 @@ class LostVehicleHold:
         for vid in self.autopilot_hold:
             if vid in self.hold_confirmed:
                 continue
-            ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+            v = self.links.vehicles[vid]
+            # A HEARTBEAT from after the first command: the one before may show a Hold since left
+            if v.last_heartbeat_ns > self.hold_first_sent_ns.get(vid, 0) and self.autopilots[vid].in_hold(v):
+                self.hold_confirmed.add(vid)
+                continue
+            ack = v.acks.get(mavlink.MAV_CMD_DO_SET_MODE)
             if (ack is not None and ack[0] != mavlink.MAV_RESULT_ACCEPTED and vid not in self.hold_refusals
                     and ack[1] >= self.hold_first_sent_ns.get(vid, 0)):
                 self.hold_refusals.add(vid)  # said once; the command is resent all the same
                 self._say(t, f"vehicle {vid} refused Hold: {self.links.refusal(vid, ack[0])}", error=True)
-            if self.autopilots[vid].in_hold(self.links.vehicles[vid]):
-                self.hold_confirmed.add(vid)
-            elif t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:
+            if t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:
                 self._command_hold(t, vid)
 
     def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:

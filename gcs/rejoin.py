@@ -5,8 +5,8 @@ one by its offboard failsafe, the others by command. When the lost vehicle's tel
 for ``REJOIN_AFTER_S`` without a break, the ground controller takes them back, each step confirmed by
 the vehicles before the next:
 
-1. **Hold commanded to the vehicle that came back** (its ACCEPTED ACK). Its Hold is the failsafe's: the
-   mode fallback's action (``Failsafe::checkModeFallback``, PX4-Autopilot
+1. **Hold commanded to the vehicle that came back** (an ACCEPTED that stands for ``ACK_SETTLE_S``). Its
+   Hold is the failsafe's: the mode fallback's action (``Failsafe::checkModeFallback``, PX4-Autopilot
    ``src/modules/commander/failsafe/failsafe.cpp``) keeps ``ActionOptions``' default clear condition,
    WhenConditionClears (``framework.h``), so ``FailsafeBase::removeAction`` (``framework.cpp``) drops it
    as soon as the offboard signal is back, and the first setpoint it got would take it alone to
@@ -15,21 +15,25 @@ the vehicles before the next:
    (``UserModeIntention::change``) and stays.
 2. **The full law streamed to all**, for the payload held where it is (its measured position and
    heading), for ``PRESTREAM_S``: PX4 takes OFFBOARD only with the offboard signal
-   (``OffboardChecks::checkAndReport``), as at the set-up (:mod:`gcs.autopilots.px4`).
+   (``OffboardChecks::checkAndReport``), as at the set-up (:mod:`gcs.autopilots.px4`). A HEARTBEAT is
+   asked of the vehicle back: should it show OFFBOARD (its Hold did not take), step 3 comes at once.
 3. **OFFBOARD commanded to all at once**, resent every ``REJOIN_RESEND_S`` to any whose HEARTBEAT
-   does not show it yet (one HEARTBEAT asked for out of turn after each send).
+   since the command does not show it yet (one asked for out of turn after each send; the last one
+   from before the loss showed OFFBOARD too).
 
-Then the flight ends as any does: the payload flown back to its stand (no faster than
-``RETURN_PEAK_SPEED_M_S`` at the move's peak), held over it, set down and the vehicles disarmed. A step
-not confirmed within ``REJOIN_GIVE_UP_S`` (a refusal, a link that goes again) gives the rejoin up, once
+It begins, and goes on through step 2, only with every vehicle armed and the others still in Hold: a
+mode the pilot or the autopilot chose meanwhile (Land, Position, a battery failsafe) is theirs, and a
+vehicle that rebooted is not armed. Then the flight ends as any does: the payload flown back to its
+stand (no faster than ``RETURN_PEAK_SPEED_M_S`` at the move's peak), held over it, set down and the
+vehicles disarmed. A step not confirmed within ``REJOIN_GIVE_UP_S`` (a refusal), a vehicle back silent
+again for ``lost_after_s`` before step 3, or one of the others out of Hold, gives the rejoin up, once
 and for the flight: the vehicles are commanded Hold again and the flight ends "held", as without the
-link back (so does Ctrl-C during a rejoin). A vehicle lost
-again after step 2 is lost again, as the first time.
+link back (so does Ctrl-C during a rejoin). A vehicle silent in step 3 is lost again, as the first time.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
-``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``autopilot_hold``, ``hold_confirmed``, ``estimate``,
-``trajectory``, ``stand``, ``lost_events``, ``counts``, ``end_held_requested``, ``_command_hold``,
-``_return_to_stand`` and ``_say``.
+``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``ahead``, ``autopilot_hold``, ``estimate``, ``trajectory``,
+``stand``, ``lost_events``, ``counts``, ``back_since``, ``rejoin``, ``rejoins_given_up``, ``return_requested``,
+``end_held_requested``, ``_begin_handover``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
 """
 
 from __future__ import annotations
@@ -53,7 +57,8 @@ PRESTREAM_S = 0.5
 # of turn after each send, takes a round trip to show it.
 REJOIN_RESEND_S = 0.5
 # PX4 acknowledges a mode command twice: its MAVLink receiver ACCEPTED at once, then the commander its
-# own result (gcs.autopilots.base.confirm_modes); an ACCEPTED this old has had the second one's time.
+# own result (gcs.autopilots.base.confirm_modes); an ACCEPTED that has stood this long (flight time)
+# has had the second one's time.
 ACK_SETTLE_S = 0.2
 # A step not confirmed in this long gives the rejoin up (flight time).
 REJOIN_GIVE_UP_S = 5.0
@@ -75,6 +80,7 @@ class Rejoin:
     since_s: float
     sent_at_s: dict = field(default_factory=dict)  # vehicle id -> flight time of its last mode command
     sent_ns: dict = field(default_factory=dict)  # vehicle id -> monotonic ns of its first one in this step
+    accepted_at_s: dict = field(default_factory=dict)  # vehicle id -> flight time its ACCEPTED was first seen
     refusals: set = field(default_factory=set)  # vehicles whose refusal was reported in this step
 
 
@@ -93,26 +99,54 @@ class LostVehicleRejoin:
                 self.back_since.pop(vid, None)
         r = self.rejoin
         if r is None:
-            if self.lost and all(v in self.back_since and t - self.back_since[v] >= REJOIN_AFTER_S for v in self.lost):
+            if (self.lost and all(v in self.back_since and t - self.back_since[v] >= REJOIN_AFTER_S for v in self.lost)
+                    and self._still_held(t, "not begun") is None):
                 self._start_rejoin(t)
             return
-        if r.step != OFFBOARD_STEP and any(v not in self.back_since for v in r.vehicles):
-            return self._give_up_rejoin(t, f"vehicle(s) {r.vehicles} silent again")
+        if r.step != OFFBOARD_STEP:
+            # Silent again for lost_after_s: lost again (in the OFFBOARD step _check_lost says so, the
+            # vehicle being no longer lost); a shorter gap in a radio link is ridden through.
+            if any(ages[f"vehicle {v}"] > self.config.lost_after_s for v in r.vehicles):
+                return self._give_up_rejoin(t, f"vehicle(s) {r.vehicles} silent again")
+            why = self._still_held(t, "given up")
+            if why is not None:
+                return self._give_up_rejoin(t, why)
         if t - r.since_s >= REJOIN_GIVE_UP_S:
             return self._give_up_rejoin(t, f"step '{r.step}' not confirmed in {REJOIN_GIVE_UP_S:g} s")
         if r.step == HOLD_STEP:
-            waiting = [v for v in r.vehicles if not self._mode_accepted(r, v)]
+            waiting = [v for v in r.vehicles if not self._mode_accepted(t, r, v)]
             self._resend(t, r, waiting, self.autopilots[r.vehicles[0]].hold_mode)
-            if not waiting and t - r.since_s >= ACK_SETTLE_S:
+            if not waiting:
                 self._stream_full_law(t)
         elif r.step == PRESTREAM_STEP:
-            if t - r.since_s >= PRESTREAM_S:
+            early = [v for v in r.vehicles if self._shows(r, v, self.autopilots[v].in_flying_mode)]
+            if early:  # the commanded Hold did not take: it flies the law alone, so the others at once
+                self._say(t, f"vehicle(s) {early} in OFFBOARD before the command: OFFBOARD for all now", error=True)
+            if early or t - r.since_s >= PRESTREAM_S:
                 self._command_flying_mode(t)
         else:
-            waiting = [v for v in self.ids if not self.autopilots[v].in_flying_mode(self.links.vehicles[v])]
+            waiting = [v for v in self.ids if not self._shows(r, v, self.autopilots[v].in_flying_mode)]
             self._resend(t, r, waiting, self.autopilots[self.ids[0]].flying_mode)
             if not waiting:
                 self._rejoined(t)
+
+    def _still_held(self, t: float, what: str) -> str | None:
+        """Why the rejoin cannot go on, or None: before OFFBOARD every vehicle must still be armed and,
+        but for those back, in its autopilot's hold. A mode the pilot or the autopilot chose meanwhile
+        (Land, Position, a battery failsafe) is theirs, and a vehicle that rebooted is not armed."""
+        back = self.rejoin.vehicles if self.rejoin is not None else sorted(self.lost)
+        disarmed = [v for v in self.ids if not self.links.vehicles[v].armed]
+        moved = [v for v in self.autopilot_hold if v not in back
+                 and not self.autopilots[v].in_hold(self.links.vehicles[v])]
+        if not disarmed and not moved:
+            return None
+        why = (f"vehicle(s) {disarmed} not armed" if disarmed else "") + ("; " if disarmed and moved else "") + \
+              (f"vehicle(s) {moved} out of Hold (the pilot's or the autopilot's choice)" if moved else "")
+        if what == "not begun" and not self.rejoins_given_up:
+            self.rejoins_given_up += 1  # said once; the vehicles stay as they are
+            self.lost_events[-1].update(rejoin_given_up=why)
+            self._say(t, f"rejoin not begun: {why}", error=True)
+        return why
 
     def _start_rejoin(self, t: float) -> None:
         back = sorted(self.lost)
@@ -133,6 +167,9 @@ class LostVehicleRejoin:
         state = self.estimate[1]
         self.trajectory = Hover(position=tuple(float(x) for x in state.x0), yaw_rad=yaw_of(state.R0))
         self.rejoin = Rejoin(vehicles=r.vehicles, step=PRESTREAM_STEP, since_s=t)
+        for vid in r.vehicles:  # a HEARTBEAT now: if the commanded Hold did not take, it shows OFFBOARD
+            self.rejoin.sent_ns[vid] = time.monotonic_ns()
+            self.links.request_message(vid, HEARTBEAT_ID)
         self._say(t, f"vehicles {r.vehicles} in commanded Hold: the full law streamed to all, the payload held at "
                      f"({state.x0[0]:.2f}, {state.x0[1]:.2f}, {state.x0[2]:.2f}) m NED")
 
@@ -149,13 +186,14 @@ class LostVehicleRejoin:
         self.rejoin = None
         self.autopilot_hold = []
         self.back_since.clear()
+        self.return_requested = False  # an earlier Ctrl-C's: the next one goes on with this return
         held_at = self.trajectory.at(t)
         distance = float(np.linalg.norm(held_at.position - self.stand))
         duration = max(self.config.return_s, SMOOTH_STEP_PEAK_RATIO * distance / RETURN_PEAK_SPEED_M_S)
         self._return_to_stand(t, ReturnToRest(held_at, tuple(self.stand), duration))
         self.lost_events[-1].update(rejoined_at_s=round(t, 3), rejoin_commands=self.counts["rejoin_commands"])
         self._say(t, f"vehicle(s) {r.vehicles} rejoined: all in OFFBOARD; the payload flown {distance:.2f} m back to "
-                     f"its stand in {duration:.1f} s and landed")
+                     f"its stand in {duration:.1f} s, to be landed there")
 
     def _give_up_rejoin(self, t: float, why: str) -> None:
         """Back to the autopilots' hold, for every vehicle: the flight then ends "held"."""
@@ -170,8 +208,7 @@ class LostVehicleRejoin:
         self.ctrl = self.full_ctrl.degraded([self.ids.index(v) for v in r.vehicles])
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None
-        self.autopilot_hold = [v for v in self.ids if v not in self.lost]
-        self.hold_confirmed.clear()
+        self._begin_handover(t, [v for v in self.ids if v not in self.lost])
         for vid in self.ids:
             self._command_hold(t, vid)
         self._say(t, f"rejoin given up ({why}): Hold commanded to every vehicle again", error=True)
@@ -196,7 +233,17 @@ class LostVehicleRejoin:
             if t - r.sent_at_s.get(vid, -np.inf) >= REJOIN_RESEND_S:
                 self._send_mode(t, r, vid, mode)
 
-    def _mode_accepted(self, r: Rejoin, vid: int) -> bool:
-        """An ACCEPTED ACK to a mode command since this step's first one."""
+    def _mode_accepted(self, t: float, r: Rejoin, vid: int) -> bool:
+        """The mode command answered ACCEPTED since this step's first one, and still so ``ACK_SETTLE_S``
+        after that answer came (PX4's commander may follow its MAVLink receiver's ACCEPTED with a refusal)."""
         ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
-        return ack is not None and vid in r.sent_ns and ack[1] >= r.sent_ns[vid] and ack[0] == mavlink.MAV_RESULT_ACCEPTED
+        if not (ack is not None and vid in r.sent_ns and ack[1] >= r.sent_ns[vid] and ack[0] == mavlink.MAV_RESULT_ACCEPTED):
+            r.accepted_at_s.pop(vid, None)
+            return False
+        return t - r.accepted_at_s.setdefault(vid, t) >= ACK_SETTLE_S
+
+    def _shows(self, r: Rejoin, vid: int, in_mode) -> bool:
+        """A HEARTBEAT received since this step's first command to ``vid`` (or its request) shows the mode:
+        the last one before the command (vehicle 2's from before its loss showed OFFBOARD) does not count."""
+        v = self.links.vehicles[vid]
+        return vid in r.sent_ns and v.last_heartbeat_ns > r.sent_ns[vid] and in_mode(v)

@@ -105,12 +105,21 @@ class PlantServer(MessageRouting, Lockstep, PlantReport):
         self._moment = np.zeros((n, 3))
         self._kinematics = None  # (state, vehicle positions, velocities) of the state last computed
         ports = config.vehicle_ports or tuple(14560 + 10 * i for i in range(n))
-        self.endpoints = [UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]), AUTOPILOT_COMPONENT_ID)
-                          for i in range(n)]
-        # Signatures and senders are checked for the emulated vehicles; a firmware checks its own.
-        # Each vehicle is an autopilot of its own, with its own stream table; its link id is its index.
-        key = load_key(config.signing_key_file)
-        store = timestamp_store_for(config.signing_key_file, "plant") if key else None
+        self.endpoints = []
+        try:  # a port taken (PortInUseError) or a bad key: what was made so far is closed before the error goes on
+            for i in range(n):
+                self.endpoints.append(UdpEndpoint((config.bind_host, ports[i]), int(s.vehicle_ids[i]),
+                                                  AUTOPILOT_COMPONENT_ID))
+            # Signatures and senders are checked for the emulated vehicles; a firmware checks its own.
+            # Each vehicle is an autopilot of its own, with its own stream table; its link id is its index.
+            key = load_key(config.signing_key_file)
+            store = timestamp_store_for(config.signing_key_file, "plant") if key else None
+        except BaseException:
+            for e in self.endpoints:
+                e.close()
+            for fleet in self.firmware_fleets:
+                fleet.close()
+            raise
         self.signings = [None if key is None or i in on_firmware else Signing(key, store, start_ahead_s=AUTOPILOT_START_AHEAD_S)
                          for i in range(n)]
         for i, signing in enumerate(self.signings):

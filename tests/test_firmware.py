@@ -143,12 +143,16 @@ def test_a_px4_simulator_port_taken_leaves_no_work_folder_or_socket_behind(syste
     from sitl_plant.firmware.fleets import PX4FirmwareFleet
     from sitl_plant.firmware.px4_simulator import SIMULATOR_PORT
 
+    first = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     taken = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     try:
+        first.bind(("127.0.0.1", SIMULATOR_PORT))  # free here, for the fleet's first instance
+        first.close()
         taken.bind(("127.0.0.1", SIMULATOR_PORT + 1))  # the second instance's
     except OSError:
+        first.close()
         taken.close()
-        pytest.skip(f"TCP {SIMULATOR_PORT + 1} is in use here already")
+        pytest.skip(f"TCP {SIMULATOR_PORT} or {SIMULATOR_PORT + 1} is in use here already (another PX4 run)")
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     try:
         with pytest.raises(PortInUseError, match=f"127.0.0.1:{SIMULATOR_PORT + 1}"):

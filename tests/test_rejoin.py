@@ -30,27 +30,50 @@ PERIOD_S = 0.005
 
 
 class Vehicles:
-    """Stand-in for gcs.vehicles.VehicleLinks: three PX4s in Hold that answer DO_SET_MODE at once,
-    ACCEPTED with the mode shown, or with ``refuse[vid]`` for the modes in ``refused_modes``."""
+    """Stand-in for gcs.vehicles.VehicleLinks: three armed PX4s in Hold that answer DO_SET_MODE at once,
+    ACCEPTED with the mode shown in a HEARTBEAT, or with ``refuse[vid]`` for the modes in
+    ``refused_modes``. ``second_ack[vid]``: as PX4, the MAVLink receiver's ACCEPTED at once, then the
+    commander's own answer (that result) a few cycles later. ``heartbeats`` False: none arrive."""
 
     def __init__(self):
-        self.vehicles = {vid: VehicleTelemetry(vid, custom_mode=HOLD) for vid in (1, 2, 3)}
+        self.vehicles = {vid: VehicleTelemetry(vid, custom_mode=HOLD, armed=True, last_heartbeat_ns=time.monotonic_ns())
+                         for vid in (1, 2, 3)}
         self.sent: list[tuple] = []  # (vehicle, (main, sub)) of each DO_SET_MODE
         self.refuse: dict[int, int] = {}
         self.refused_modes = {(PX4_OFFBOARD, 0)}
+        self.second_ack: dict[int, int] = {}
+        self.later: list[list] = []  # [cycles to go, vehicle, result, mode]
+        self.heartbeats = True
 
     def send_command(self, vid, command, *params):
         assert command == mavlink.MAV_CMD_DO_SET_MODE and params[0] == mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         mode = (int(params[1]), int(params[2]))
         self.sent.append((vid, mode))
-        v = self.vehicles[vid]
         result = self.refuse.get(vid, mavlink.MAV_RESULT_ACCEPTED) if mode in self.refused_modes else 0
-        v.acks[command] = (result, time.monotonic_ns())
-        if result == mavlink.MAV_RESULT_ACCEPTED:
+        if vid in self.second_ack:
+            self._answer(vid, mavlink.MAV_RESULT_ACCEPTED, None)
+            self.later.append([3, vid, self.second_ack[vid], mode])
+        else:
+            self._answer(vid, result, mode)
+
+    def _answer(self, vid, result, mode):
+        v = self.vehicles[vid]
+        v.acks[mavlink.MAV_CMD_DO_SET_MODE] = (result, time.monotonic_ns())
+        if result == mavlink.MAV_RESULT_ACCEPTED and mode is not None:
             v.custom_mode = px4_custom_mode(*mode)
+            self.request_message(vid, 0)
+
+    def cycle(self):
+        for entry in list(self.later):
+            entry[0] -= 1
+            if entry[0] == 0:
+                self.later.remove(entry)
+                self._answer(*entry[1:])
 
     def request_message(self, vid, message_id):
-        assert message_id == 0  # a HEARTBEAT: the stand-in's modes show at once
+        assert message_id == 0  # a HEARTBEAT, at once
+        if self.heartbeats:
+            self.vehicles[vid].last_heartbeat_ns = time.monotonic_ns()
 
     def refusal(self, vid, result):
         return RESULT_NAMES[result]
@@ -80,17 +103,18 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
         self.trajectory = Hover(position=tuple(self.held_at + 0.3))  # the payload law's hold, not where it hangs
         self.lost_events = [dict(vehicles=[2], at_s=5.0, remaining=[1, 3])]
         self.counts = dict(hold_commands=0, rejoin_commands=0)
-        self.hold_commanded_at, self.hold_first_sent_ns, self.hold_refusals = {}, {}, set()
+        self.hold_commanded_at, self.hold_first_sent_ns, self.hold_refusals, self.handed_at = {}, {}, set(), 5.0
         self.events: list[tuple] = []
 
     def _say(self, t, text, error=False):
         self.events.append((round(t, 3), text))
 
-    def fly(self, until_s: float, silent=(), t0: float = 11.0):
-        """Control cycles from ``t0``: the lost vehicle's telemetry fresh, or stale for those in ``silent``."""
+    def fly(self, until_s: float, silent=(), t0: float = 11.0, silent_for_s: float = 5.0):
+        """Control cycles from ``t0``: every vehicle's telemetry fresh, or ``silent_for_s`` old for those in ``silent``."""
         t = t0
         while t < until_s:
-            ages = {f"vehicle {vid}": (5.0 if vid in silent else 0.0) for vid in self.ids}
+            ages = {f"vehicle {vid}": (silent_for_s if vid in silent else 0.0) for vid in self.ids}
+            self.links.cycle()
             self._check_lost(t, ages)
             self._check_rejoin(t, ages)
             t = round(t + PERIOD_S, 6)
@@ -99,6 +123,7 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
 
 def test_the_rejoin_commands_hold_then_streams_the_full_law_then_offboard_for_all_and_returns_home():
     loop = Loop()
+    loop.return_requested = True  # a Ctrl-C before the loss: once rejoined, the next one goes on with the return
     loop.fly(11.0 + REJOIN_AFTER_S)
     assert loop.links.sent == [] and loop.rejoin is None  # back, but not for long enough yet
     loop.fly(12.0 + 0.1, t0=12.0)
@@ -118,6 +143,7 @@ def test_the_rejoin_commands_hold_then_streams_the_full_law_then_offboard_for_al
     np.testing.assert_allclose(loop.trajectory.at(t + duration).position, loop.stand, atol=1e-9)
     np.testing.assert_allclose(loop.trajectory.at(t).position, loop.held_at, atol=1e-9)
     assert loop.lost_events[0]["rejoin_commands"] == 4 and "rejoin_given_up" not in loop.lost_events[0]
+    assert not loop.return_requested
 
 
 def test_a_refused_offboard_is_reported_resent_and_the_rejoin_given_up_with_hold_for_all_and_never_tried_again():
@@ -199,3 +225,54 @@ def test_a_refused_hold_is_reported_once_and_resent():
         t = round(t + PERIOD_S, 6)
     assert [text for _, text in loop.events if "refused" in text] == ["vehicle 3 refused Hold: denied"]
     assert loop.hold_confirmed == {1} and [vid for vid, _ in loop.links.sent].count(3) == 5  # every 0.5 s
+
+
+def test_an_accepted_hold_then_refused_by_px4s_commander_streams_nothing_and_the_rejoin_is_given_up():
+    """PX4's MAVLink receiver says ACCEPTED at once and its commander its own result after: the ACCEPTED
+    must stand ACK_SETTLE_S before the stream, or a refused Hold would let the failsafe's clear."""
+    loop = Loop()
+    loop.links.second_ack[2] = mavlink.MAV_RESULT_DENIED
+    loop.fly(12.0 + REJOIN_GIVE_UP_S + 0.1)
+    assert loop.lost == {2} and loop.ctrl.lost == (1,)  # never streamed to
+    assert "vehicle 2: mode command refused in rejoin step 'hold': denied" in [text for _, text in loop.events]
+    assert "not confirmed" in loop.lost_events[0]["rejoin_given_up"]
+
+
+def test_offboard_is_confirmed_only_by_a_heartbeat_sent_after_the_command():
+    """Vehicle 2's last HEARTBEAT before its loss showed OFFBOARD; none since (a lossy radio) confirms nothing."""
+    loop = Loop()
+    t = loop.fly(12.5)
+    assert loop.rejoin.step == "prestream"
+    loop.links.heartbeats = False  # from now: their custom_mode says OFFBOARD, no HEARTBEAT since the command
+    t = loop.fly(12.75, t0=t)
+    assert loop.rejoin.step == "offboard"
+    loop.fly(12.0 + 0.2 + PRESTREAM_S + 3.0, t0=t)
+    assert loop.rejoin is not None and loop.autopilot_hold and not loop.ending  # not rejoined on old HEARTBEATs
+    assert [mode for vid, mode in loop.links.sent if vid == 2].count((PX4_OFFBOARD, 0)) >= 5  # resent
+
+
+@pytest.mark.parametrize("change", ["landing", "rebooted"])
+def test_no_rejoin_over_a_mode_the_pilot_chose_or_a_vehicle_not_armed(change):
+    loop = Loop()
+    if change == "landing":
+        loop.links.vehicles[1].custom_mode = px4_custom_mode(PX4_AUTO, 6)  # AUTO.LAND, from the pilot
+    else:
+        loop.links.vehicles[2].armed = False  # it came back after a reboot
+    loop.fly(14.0)
+    assert loop.links.sent == [] and loop.rejoin is None and loop.rejoins_given_up == 1
+    why = loop.lost_events[0]["rejoin_given_up"]
+    assert ("[1] out of Hold" in why) if change == "landing" else ("[2] not armed" in why), why
+
+
+def test_a_short_gap_in_the_hold_step_is_ridden_through_and_silence_in_the_stream_is_a_loss_again():
+    loop = Loop()
+    loop.links.second_ack[2] = 0  # ACCEPTED twice: the step takes ACK_SETTLE_S at least
+    t = loop.fly(12.05)
+    t = loop.fly(12.35, t0=t, silent={2}, silent_for_s=0.3)  # a radio's gap, shorter than lost_after_s
+    assert loop.rejoin is not None and loop.rejoins_given_up == 0
+    t = loop.fly(12.5, t0=t)
+    assert loop.rejoin.step == "prestream" and loop.lost == set()
+    loop.fly(t + 0.1, t0=t, silent={2})  # now silent for lost_after_s, before OFFBOARD was commanded: lost again
+    assert loop.rejoin is None and loop.lost == {2} and loop.ctrl.lost == (1,) and loop.autopilot_hold == [1, 3]
+    assert "lost again" in loop.lost_events[0]["rejoin_given_up"] and len(loop.lost_events) == 2
+    assert (PX4_OFFBOARD, 0) not in [mode for _, mode in loop.links.sent]
