@@ -47,7 +47,7 @@ from .flight import ConnectionTimeout, FlightResult, FlyConfig
 from .input_wait import CLOCK_TOLERANCE_MS, InputWaiting
 from .inputs import InputHealth, links_from_vehicles, reference_now
 from .landing import EndSequence
-from .lost_vehicles import HELD_END_AFTER_S, LostVehicleHold
+from .lost_vehicles import LostVehicleHold
 from .metrics import FlightLog
 from .position_integral import PositionIntegral
 from .predictor import align_vehicles, predict, whole_ticks
@@ -247,9 +247,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
                     self._give_up_rejoin(t, "interrupted")
                 if self.rejoin is None:
                     self._keep_handing_to_hold(t)
-                confirmed = set(self.autopilot_hold) <= self.hold_confirmed or t >= self.handed_at + HELD_END_AFTER_S
-                if self.rejoin is None and confirmed and (self.end_held_requested or t >= self.config.duration_s
-                                                          + self.config.return_s + self.config.hold_s):
+                if self._held_flight_over(t):
                     held = {str(vid): vid in self.hold_confirmed and self.autopilots[vid].in_hold(self.links.vehicles[vid])
                             for vid in self.autopilot_hold}
                     self.lost_events[-1].update(in_hold_at_end=held, hold_commands=self.counts["hold_commands"])

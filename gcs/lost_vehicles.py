@@ -29,6 +29,7 @@ LOST_LINK_INTEGRAL_GAIN = 1.0
 # A vehicle handed to its autopilot's hold whose HEARTBEAT does not show it yet gets the command again
 # this often (flight time): as the set-up resends its commands (gcs.vehicles, every 0.5 s).
 HOLD_COMMAND_RESEND_S = 0.5
+HEARTBEAT_ID = 0  # MAVLINK_MSG_ID_HEARTBEAT, asked for out of turn (MAV_CMD_REQUEST_MESSAGE)
 # A held flight ends (at its time, or on Ctrl-C) once each vehicle's HEARTBEAT has shown the hold, or
 # this long (flight time) after the handover: four resends of the command, and HEARTBEATs at 1 Hz.
 HELD_END_AFTER_S = 2.0
@@ -60,10 +61,11 @@ class LostVehicleHold:
         if not newly:
             return
         self.lost.update(newly)
-        if self.rejoin is not None:  # a rejoin under way (gcs.rejoin) ends with a vehicle lost again
+        if self.rejoin is not None:  # a rejoin under way (gcs.rejoin) ends with a vehicle lost again: one try a flight
             self.lost_events[-1].update(rejoin_given_up=f"vehicle(s) {newly} lost again")
             self._say(t, f"rejoin ended: vehicle(s) {newly} lost again", error=True)
             self.rejoin = None
+            self.rejoins_given_up += 1
         self.back_reported -= set(newly)
         remaining = [vid for vid in self.ids if vid not in self.lost]
         self.autopilot_hold = [vid for vid in self.autopilot_hold if vid not in self.lost]
@@ -122,6 +124,7 @@ class LostVehicleHold:
         self.hold_first_sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: its ACK may come at once
         self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                                 *self.autopilots[vid].hold_mode)
+        self.links.request_message(vid, HEARTBEAT_ID)  # its word for the mode now, not at the next 1 Hz beat
         self.hold_commanded_at[vid] = t
         self.counts["hold_commands"] += 1
 
@@ -145,6 +148,14 @@ class LostVehicleHold:
                 self._say(t, f"vehicle {vid} refused Hold: {self.links.refusal(vid, ack[0])}", error=True)
             if t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:
                 self._command_hold(t, vid)
+
+    def _held_flight_over(self, t: float) -> bool:
+        """With vehicles in their autopilots' hold: the flight ends when it would have (trajectory, return
+        and hold times) or on Ctrl-C, once no rejoin is under way and each hold is confirmed by a HEARTBEAT
+        (or HELD_END_AFTER_S after the handover, its command resent meanwhile)."""
+        confirmed = set(self.autopilot_hold) <= self.hold_confirmed or t >= self.handed_at + HELD_END_AFTER_S
+        due = self.end_held_requested or t >= self.config.duration_s + self.config.return_s + self.config.hold_s
+        return self.rejoin is None and confirmed and due
 
     def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:
         """Integral action on the payload position, spent on the lost links' assumed forces (payload frame).

@@ -45,6 +45,7 @@ import numpy as np
 
 from protocol.mavlink_link import mavlink
 
+from .lost_vehicles import HEARTBEAT_ID
 from .trajectory import Hover, ReturnToRest, yaw_of
 
 # The lost vehicle's telemetry back this long, without a gap of stale_after_s, before it is taken back.
@@ -66,7 +67,6 @@ REJOIN_GIVE_UP_S = 5.0
 # mean speed; this is the paper's figure-eight's own top speed, about.
 RETURN_PEAK_SPEED_M_S = 1.5
 SMOOTH_STEP_PEAK_RATIO = 2.4609375  # max of d/dtau (126 tau^5 - 420 tau^6 + 540 tau^7 - 315 tau^8 + 70 tau^9)
-HEARTBEAT_ID = 0
 
 HOLD_STEP, PRESTREAM_STEP, OFFBOARD_STEP = "hold", "prestream", "offboard"
 
@@ -99,8 +99,11 @@ class LostVehicleRejoin:
                 self.back_since.pop(vid, None)
         r = self.rejoin
         if r is None:
+            # Each of the others' Hold confirmed by its HEARTBEAT first (a HEARTBEAT lost, or a Hold refused
+            # once, only makes it wait).
+            held = [v for v in self.autopilot_hold if v not in self.lost]
             if (self.lost and all(v in self.back_since and t - self.back_since[v] >= REJOIN_AFTER_S for v in self.lost)
-                    and self._still_held(t, "not begun") is None):
+                    and set(held) <= self.hold_confirmed and self._still_held(t, "not begun") is None):
                 self._start_rejoin(t)
             return
         if r.step != OFFBOARD_STEP:
@@ -130,20 +133,23 @@ class LostVehicleRejoin:
             if not waiting:
                 self._rejoined(t)
 
-    def _still_held(self, t: float, what: str) -> str | None:
-        """Why the rejoin cannot go on, or None: before OFFBOARD every vehicle must still be armed and,
-        but for those back, in its autopilot's hold. A mode the pilot or the autopilot chose meanwhile
-        (Land, Position, a battery failsafe) is theirs, and a vehicle that rebooted is not armed."""
+    def _left_alone(self) -> list[int]:
+        """The vehicles the rejoin must not touch: not armed (one that rebooted), or out of the Hold their
+        HEARTBEAT had confirmed (a mode the pilot or the autopilot chose meanwhile: Land, Position, a
+        battery failsafe, is theirs). Before OFFBOARD every other vehicle must be neither."""
         back = self.rejoin.vehicles if self.rejoin is not None else sorted(self.lost)
-        disarmed = [v for v in self.ids if not self.links.vehicles[v].armed]
-        moved = [v for v in self.autopilot_hold if v not in back
-                 and not self.autopilots[v].in_hold(self.links.vehicles[v])]
-        if not disarmed and not moved:
+        return [v for v in self.ids if not self.links.vehicles[v].armed
+                or (v not in back and v in self.hold_confirmed and not self.autopilots[v].in_hold(self.links.vehicles[v]))]
+
+    def _still_held(self, t: float, what: str) -> str | None:
+        """Why the rejoin cannot go on (:meth:`_left_alone`), or None. Not begun for that reason, it is not
+        tried again this flight (said once)."""
+        left = self._left_alone()
+        if not left:
             return None
-        why = (f"vehicle(s) {disarmed} not armed" if disarmed else "") + ("; " if disarmed and moved else "") + \
-              (f"vehicle(s) {moved} out of Hold (the pilot's or the autopilot's choice)" if moved else "")
-        if what == "not begun" and not self.rejoins_given_up:
-            self.rejoins_given_up += 1  # said once; the vehicles stay as they are
+        why = f"vehicle(s) {left} not armed or out of Hold (the pilot's or the autopilot's choice)"
+        if what == "not begun":
+            self.rejoins_given_up += 1
             self.lost_events[-1].update(rejoin_given_up=why)
             self._say(t, f"rejoin not begun: {why}", error=True)
         return why
@@ -208,10 +214,14 @@ class LostVehicleRejoin:
         self.ctrl = self.full_ctrl.degraded([self.ids.index(v) for v in r.vehicles])
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None
+        left = self._left_alone()  # a pilot's Land or a vehicle not armed is not overridden here either
         self._begin_handover(t, [v for v in self.ids if v not in self.lost])
+        self.hold_confirmed.update(left)  # nothing resent to them
         for vid in self.ids:
-            self._command_hold(t, vid)
-        self._say(t, f"rejoin given up ({why}): Hold commanded to every vehicle again", error=True)
+            if vid not in left:
+                self._command_hold(t, vid)
+        self._say(t, f"rejoin given up ({why}): Hold commanded to every vehicle again"
+                     + (f" but {left}, left as they are" if left else ""), error=True)
 
     def _send_mode(self, t: float, r: Rejoin, vid: int, mode: tuple) -> None:
         r.sent_at_s[vid] = t

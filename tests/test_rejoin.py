@@ -31,19 +31,24 @@ PERIOD_S = 0.005
 
 class Vehicles:
     """Stand-in for gcs.vehicles.VehicleLinks: three armed PX4s in Hold that answer DO_SET_MODE at once,
-    ACCEPTED with the mode shown in a HEARTBEAT, or with ``refuse[vid]`` for the modes in
-    ``refused_modes``. ``second_ack[vid]``: as PX4, the MAVLink receiver's ACCEPTED at once, then the
-    commander's own answer (that result) a few cycles later. ``heartbeats`` False: none arrive."""
+    ACCEPTED, or ``refuse[vid]`` for the modes in ``refused_modes``. ``second_ack[vid]``: as PX4, the
+    MAVLink receiver's ACCEPTED at once, then the commander's own answer (that result) a few cycles
+    later. ``ignores_hold``: an ACCEPTED Hold that does not take. A vehicle's mode (``modes``) is seen
+    only in a HEARTBEAT: one asked for (REQUEST_MESSAGE) or its 1 Hz beat, except from those in
+    ``no_heartbeats`` (a lossy radio)."""
 
     def __init__(self):
-        self.vehicles = {vid: VehicleTelemetry(vid, custom_mode=HOLD, armed=True, last_heartbeat_ns=time.monotonic_ns())
-                         for vid in (1, 2, 3)}
+        now = time.monotonic_ns()
+        self.vehicles = {vid: VehicleTelemetry(vid, custom_mode=HOLD, armed=True, last_heartbeat_ns=now) for vid in (1, 2, 3)}
+        self.modes = {vid: HOLD for vid in (1, 2, 3)}  # what each flies
         self.sent: list[tuple] = []  # (vehicle, (main, sub)) of each DO_SET_MODE
         self.refuse: dict[int, int] = {}
         self.refused_modes = {(PX4_OFFBOARD, 0)}
         self.second_ack: dict[int, int] = {}
+        self.ignores_hold: set[int] = set()
         self.later: list[list] = []  # [cycles to go, vehicle, result, mode]
-        self.heartbeats = True
+        self.no_heartbeats: set[int] = set()
+        self.cycles = 0
 
     def send_command(self, vid, command, *params):
         assert command == mavlink.MAV_CMD_DO_SET_MODE and params[0] == mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -57,23 +62,30 @@ class Vehicles:
             self._answer(vid, result, mode)
 
     def _answer(self, vid, result, mode):
-        v = self.vehicles[vid]
-        v.acks[mavlink.MAV_CMD_DO_SET_MODE] = (result, time.monotonic_ns())
+        self.vehicles[vid].acks[mavlink.MAV_CMD_DO_SET_MODE] = (result, time.monotonic_ns())
         if result == mavlink.MAV_RESULT_ACCEPTED and mode is not None:
-            v.custom_mode = px4_custom_mode(*mode)
-            self.request_message(vid, 0)
+            if not (vid in self.ignores_hold and mode == (PX4_AUTO, PX4_AUTO_LOITER)):
+                self.modes[vid] = px4_custom_mode(*mode)
 
     def cycle(self):
+        self.cycles += 1
         for entry in list(self.later):
             entry[0] -= 1
             if entry[0] == 0:
                 self.later.remove(entry)
                 self._answer(*entry[1:])
+        if self.cycles % 200 == 0:  # 1 Hz at 200 cycles a second
+            for vid in self.vehicles:
+                self.heartbeat(vid)
+
+    def heartbeat(self, vid):
+        if vid not in self.no_heartbeats:
+            v = self.vehicles[vid]
+            v.custom_mode, v.last_heartbeat_ns = self.modes[vid], time.monotonic_ns()
 
     def request_message(self, vid, message_id):
         assert message_id == 0  # a HEARTBEAT, at once
-        if self.heartbeats:
-            self.vehicles[vid].last_heartbeat_ns = time.monotonic_ns()
+        self.heartbeat(vid)
 
     def refusal(self, vid, result):
         return RESULT_NAMES[result]
@@ -216,8 +228,8 @@ def test_a_refused_hold_is_reported_once_and_resent():
     loop = Loop()
     loop.lost, loop.autopilot_hold, loop.hold_confirmed, loop.lost_events = set(), [], set(), []
     loop.ctrl = loop.full_ctrl
-    for v in loop.links.vehicles.values():
-        v.custom_mode = OFFBOARD
+    for vid, v in loop.links.vehicles.items():
+        v.custom_mode = loop.links.modes[vid] = OFFBOARD
     loop.links.refuse[3], loop.links.refused_modes = mavlink.MAV_RESULT_DENIED, {(PX4_AUTO, PX4_AUTO_LOITER)}
     t = loop.fly(6.01, t0=6.0, silent={2})  # lost at once (5 s silent), 1 and 3 commanded Hold
     for _ in range(400):  # 2 s of cycles handing them over
@@ -239,29 +251,92 @@ def test_an_accepted_hold_then_refused_by_px4s_commander_streams_nothing_and_the
 
 
 def test_offboard_is_confirmed_only_by_a_heartbeat_sent_after_the_command():
-    """Vehicle 2's last HEARTBEAT before its loss showed OFFBOARD; none since (a lossy radio) confirms nothing."""
+    """Vehicle 2's last HEARTBEAT, from before its loss, showed OFFBOARD; none reach us since (a lossy
+    radio), so nothing confirms its switch: resent, and given up at REJOIN_GIVE_UP_S."""
     loop = Loop()
-    t = loop.fly(12.5)
-    assert loop.rejoin.step == "prestream"
-    loop.links.heartbeats = False  # from now: their custom_mode says OFFBOARD, no HEARTBEAT since the command
-    t = loop.fly(12.75, t0=t)
-    assert loop.rejoin.step == "offboard"
-    loop.fly(12.0 + 0.2 + PRESTREAM_S + 3.0, t0=t)
-    assert loop.rejoin is not None and loop.autopilot_hold and not loop.ending  # not rejoined on old HEARTBEATs
+    loop.links.vehicles[2].custom_mode = OFFBOARD
+    loop.links.no_heartbeats = {2}
+    loop.fly(12.0 + 0.2 + PRESTREAM_S + 3.0)
+    assert loop.rejoin is not None and loop.rejoin.step == "offboard" and not loop.ending  # not on the old one
     assert [mode for vid, mode in loop.links.sent if vid == 2].count((PX4_OFFBOARD, 0)) >= 5  # resent
+    loop.fly(12.0 + 0.2 + PRESTREAM_S + REJOIN_GIVE_UP_S + 0.1, t0=12.0 + 0.2 + PRESTREAM_S + 3.0)
+    assert loop.rejoin is None and "not confirmed" in loop.lost_events[0]["rejoin_given_up"]
+
+
+def test_a_hold_that_did_not_take_shows_in_the_streams_heartbeat_and_offboard_comes_for_all_at_once():
+    loop = Loop()
+    loop.links.modes[2] = OFFBOARD  # its failsafe cleared (as PX4's does with the offboard signal back)
+    loop.links.ignores_hold = {2}
+    loop.fly(12.3)
+    assert loop.lost_events[0]["rejoined_at_s"] < 12.2 + PRESTREAM_S  # OFFBOARD for all at once, not after 0.5 s
+    assert any("in OFFBOARD before the command" in text for _, text in loop.events)
+
+
+def test_a_pilots_land_in_the_stream_step_gives_the_rejoin_up_and_vehicle_1_gets_no_hold():
+    loop = Loop()
+    t = loop.fly(12.3)
+    assert loop.rejoin.step == "prestream"
+    loop.links.modes[1] = px4_custom_mode(PX4_AUTO, 6)  # AUTO.LAND, from the pilot
+    loop.links.heartbeat(1)
+    sent = len(loop.links.sent)
+    t = loop.fly(t + 0.01, t0=t)
+    assert loop.rejoin is None and "[1] not armed or out of Hold" in loop.lost_events[0]["rejoin_given_up"]
+    assert sorted(loop.links.sent[sent:]) == [(2, (PX4_AUTO, PX4_AUTO_LOITER)), (3, (PX4_AUTO, PX4_AUTO_LOITER))]
+    for _ in range(400):  # 2 s of the hold's resends: none to vehicle 1
+        loop._keep_handing_to_hold(t)
+        t = round(t + PERIOD_S, 6)
+    assert 1 not in [vid for vid, _ in loop.links.sent[sent:]]
+
+
+def test_the_rejoin_waits_for_the_others_holds_to_be_confirmed_and_does_not_count_that():
+    loop = Loop()
+    loop.hold_confirmed = {1}  # vehicle 3's HEARTBEAT has not shown its Hold yet
+    loop.fly(14.0)
+    assert loop.links.sent == [] and loop.rejoins_given_up == 0
+    loop.hold_confirmed.add(3)
+    loop.fly(14.1, t0=14.0)
+    assert loop.links.sent == [(2, (PX4_AUTO, PX4_AUTO_LOITER))]
+
+
+def test_a_keeps_handing_to_hold_needs_a_heartbeat_from_after_the_command():
+    """Vehicles 1 and 3 showed Hold in a HEARTBEAT before the handover (say, a Hold they had since left):
+    only one sent after the command confirms it; vehicle 3's never comes, and its command is resent."""
+    loop = Loop()
+    loop.lost, loop.autopilot_hold, loop.hold_confirmed, loop.lost_events = set(), [], set(), []
+    loop.ctrl = loop.full_ctrl
+    loop.links.modes = {1: OFFBOARD, 2: OFFBOARD, 3: OFFBOARD}  # flying; their last HEARTBEATs said Hold
+    loop.links.no_heartbeats = {3}
+    t = loop.fly(6.01, t0=6.0, silent={2})
+    for _ in range(400):
+        loop._keep_handing_to_hold(t)
+        t = round(t + PERIOD_S, 6)
+    assert loop.hold_confirmed == {1} and [vid for vid, _ in loop.links.sent].count(3) == 5
+
+
+@pytest.mark.parametrize("confirmed, handed_at, at, over", [
+    ({1, 3}, 18.5, 19.0, True),  # at its time, both confirmed
+    ({1}, 18.5, 19.0, False),  # vehicle 3 not yet: up to HELD_END_AFTER_S after the handover
+    ({1}, 18.5, 20.5, True),
+    ({1, 3}, 5.0, 18.0, False),  # before its time
+])
+def test_a_held_flight_ends_at_its_time_once_each_hold_is_confirmed(confirmed, handed_at, at, over):
+    loop = Loop()  # 20 s trajectory, 4 s return, 1 s hold: due at 25 s; here as if due at 19 s
+    loop.config.duration_s = 14.0
+    loop.hold_confirmed, loop.handed_at = set(confirmed), handed_at
+    assert loop._held_flight_over(at) == over
 
 
 @pytest.mark.parametrize("change", ["landing", "rebooted"])
 def test_no_rejoin_over_a_mode_the_pilot_chose_or_a_vehicle_not_armed(change):
     loop = Loop()
     if change == "landing":
-        loop.links.vehicles[1].custom_mode = px4_custom_mode(PX4_AUTO, 6)  # AUTO.LAND, from the pilot
+        loop.links.modes[1] = loop.links.vehicles[1].custom_mode = px4_custom_mode(PX4_AUTO, 6)  # AUTO.LAND, the pilot's
     else:
         loop.links.vehicles[2].armed = False  # it came back after a reboot
     loop.fly(14.0)
     assert loop.links.sent == [] and loop.rejoin is None and loop.rejoins_given_up == 1
     why = loop.lost_events[0]["rejoin_given_up"]
-    assert ("[1] out of Hold" in why) if change == "landing" else ("[2] not armed" in why), why
+    assert f"[{1 if change == 'landing' else 2}] not armed or out of Hold" in why, why
 
 
 def test_a_short_gap_in_the_hold_step_is_ridden_through_and_silence_in_the_stream_is_a_loss_again():
@@ -275,4 +350,8 @@ def test_a_short_gap_in_the_hold_step_is_ridden_through_and_silence_in_the_strea
     loop.fly(t + 0.1, t0=t, silent={2})  # now silent for lost_after_s, before OFFBOARD was commanded: lost again
     assert loop.rejoin is None and loop.lost == {2} and loop.ctrl.lost == (1,) and loop.autopilot_hold == [1, 3]
     assert "lost again" in loop.lost_events[0]["rejoin_given_up"] and len(loop.lost_events) == 2
+    assert loop.rejoins_given_up == 1
+    sent = len(loop.links.sent)
+    loop.fly(20.0, t0=13.0)  # back again for good: one try a flight
+    assert loop.rejoin is None and (PX4_OFFBOARD, 0) not in [mode for _, mode in loop.links.sent[sent:]]
     assert (PX4_OFFBOARD, 0) not in [mode for _, mode in loop.links.sent]
