@@ -21,14 +21,17 @@ the vehicles before the next:
    since the command does not show it yet (one asked for out of turn after each send; the last one
    from before the loss showed OFFBOARD too).
 
-It begins, and goes on through step 2, only with every vehicle armed and the others still in Hold: a
-mode the pilot or the autopilot chose meanwhile (Land, Position, a battery failsafe) is theirs, and a
-vehicle that rebooted is not armed. Then the flight ends as any does: the payload flown back to its
-stand (no faster than ``RETURN_PEAK_SPEED_M_S`` at the move's peak), held over it, set down and the
-vehicles disarmed. A step not confirmed within ``REJOIN_GIVE_UP_S`` (a refusal), a vehicle back silent
-again for ``lost_after_s`` before step 3, or one of the others out of Hold, gives the rejoin up, once
-and for the flight: the vehicles are commanded Hold again and the flight ends "held", as without the
-link back (so does Ctrl-C during a rejoin). A vehicle silent in step 3 is lost again, as the first time.
+It begins only once the others' Holds are confirmed by their HEARTBEATs, and it begins and goes on
+through step 2 only with every vehicle armed and the others still in Hold. A mode the pilot or the
+autopilot chose meanwhile (Land, Position, a battery failsafe) is theirs and is never overridden, not
+even by the Hold of a rejoin given up; a vehicle that rebooted is not armed.
+
+Then the flight ends as any does: the payload flown back to its stand (no faster than
+``RETURN_PEAK_SPEED_M_S`` at the move's peak), held over it, set down and the vehicles disarmed. A step
+not confirmed within ``REJOIN_GIVE_UP_S`` (a refusal), the vehicle back silent again for ``lost_after_s``,
+or one of the others out of Hold gives the rejoin up, once and for the flight: the vehicles are
+commanded Hold again and the flight ends "held", as without the link back. So does Ctrl-C during a
+rejoin. A vehicle silent again is lost again, as the first time, and that too is the flight's one try.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
 ``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``ahead``, ``autopilot_hold``, ``estimate``, ``trajectory``,
