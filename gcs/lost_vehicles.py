@@ -30,7 +30,6 @@ LOST_LINK_INTEGRAL_GAIN = 1.0
 # A vehicle handed to its autopilot's hold whose HEARTBEAT does not show it yet gets the command again
 # this often (flight time): as the set-up resends its commands (gcs.vehicles, every 0.5 s).
 HOLD_COMMAND_RESEND_S = 0.5
-HEARTBEAT_ID = 0  # MAVLINK_MSG_ID_HEARTBEAT, asked for out of turn (MAV_CMD_REQUEST_MESSAGE)
 # A held flight ends (at its time, or on Ctrl-C) once each vehicle's HEARTBEAT has shown the hold, or
 # this long (flight time) after the handover: four resends of the command, and HEARTBEATs at 1 Hz.
 HELD_END_AFTER_S = 2.0
@@ -73,10 +72,7 @@ class LostVehicleHold:
         rank = allocation_rank(self.system.attach[[self.ids.index(v) for v in remaining]])
         verdict = (f"rank(P) = {rank} < 6: they cannot control the payload's attitude on their own"
                    if rank < 6 else "rank(P) = 6: they could still control the payload")
-        self.ctrl = self.ctrl.degraded([self.ids.index(v) for v in newly])
-        # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
-        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
-        self.ahead = None  # prepared with the old allocation
+        self._degrade(newly)
         handed = self._hand_to_autopilot_hold(t, remaining)
         # The payload law's hold: flown, or (handed over) what the setpoints still streamed follow and
         # what the flight is logged against.
@@ -88,6 +84,13 @@ class LostVehicleHold:
         self._say(t, f"vehicle(s) {', '.join(map(str, newly))} LOST (no telemetry for {cfg.lost_after_s:g} s); "
                      f"vehicles left {remaining}: {verdict}; action: {action}", error=True)
         self.lost_events.append(dict(vehicles=newly, at_s=round(t, 3), remaining=remaining, rank=rank, action=action))
+
+    def _degrade(self, vehicles: list[int]) -> None:
+        """The law for the vehicles left once ``vehicles`` no longer obey (``Controller.degraded``)."""
+        self.ctrl = self.ctrl.degraded([self.ids.index(v) for v in vehicles])
+        # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
+        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
+        self.ahead = None  # prepared with the old allocation
 
     def _hand_to_autopilot_hold(self, t: float, remaining: list[int]) -> bool:
         """Where every vehicle left has a hold mode of its own (PX4's Hold), command it and say so.
@@ -123,9 +126,7 @@ class LostVehicleHold:
 
     def _command_hold(self, t: float, vid: int) -> None:
         self.hold_first_sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: its ACK may come at once
-        self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                                *self.autopilots[vid].hold_mode)
-        self.links.request_message(vid, HEARTBEAT_ID)  # its word for the mode now, not at the next 1 Hz beat
+        self.links.send_mode(vid, self.autopilots[vid].hold_mode)
         self.hold_commanded_at[vid] = t
         self.counts["hold_commands"] += 1
 
@@ -142,11 +143,10 @@ class LostVehicleHold:
             if v.last_heartbeat_ns > self.hold_first_sent_ns.get(vid, 0) and self.autopilots[vid].in_hold(v):
                 self.hold_confirmed.add(vid)
                 continue
-            ack = v.acks.get(mavlink.MAV_CMD_DO_SET_MODE)
-            if (ack is not None and ack[0] != mavlink.MAV_RESULT_ACCEPTED and vid not in self.hold_refusals
-                    and ack[1] >= self.hold_first_sent_ns.get(vid, 0)):
+            result = self.links.mode_answer_since(vid, self.hold_first_sent_ns.get(vid, 0))
+            if result not in (None, mavlink.MAV_RESULT_ACCEPTED) and vid not in self.hold_refusals:
                 self.hold_refusals.add(vid)  # said once; the command is resent all the same
-                self._say(t, f"vehicle {vid} refused Hold: {self.links.refusal(vid, ack[0])}", error=True)
+                self._say(t, f"vehicle {vid} refused Hold: {self.links.refusal(vid, result)}", error=True)
             if t - self.hold_commanded_at[vid] >= HOLD_COMMAND_RESEND_S:
                 self._command_hold(t, vid)
 

@@ -36,7 +36,7 @@ rejoin. A vehicle silent again is lost again, as the first time, and that too is
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
 ``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``ahead``, ``autopilot_hold``, ``estimate``, ``trajectory``,
 ``stand``, ``lost_events``, ``counts``, ``back_since``, ``rejoin``, ``rejoins_given_up``, ``return_requested``,
-``end_held_requested``, ``_begin_handover``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
+``end_held_requested``, ``_begin_handover``, ``_degrade``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
 """
 
 from __future__ import annotations
@@ -48,7 +48,6 @@ import numpy as np
 
 from protocol.mavlink_link import mavlink
 
-from .lost_vehicles import HEARTBEAT_ID
 from .trajectory import Hover, ReturnToRest, yaw_of
 
 # The lost vehicle's telemetry back this long, without a gap of stale_after_s, before it is taken back.
@@ -178,7 +177,7 @@ class LostVehicleRejoin:
         self.rejoin = Rejoin(vehicles=r.vehicles, step=PRESTREAM_STEP, since_s=t)
         for vid in r.vehicles:  # a HEARTBEAT now: if the commanded Hold did not take, it shows OFFBOARD
             self.rejoin.sent_ns[vid] = time.monotonic_ns()
-            self.links.request_message(vid, HEARTBEAT_ID)
+            self.links.request_message(vid, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
         self._say(t, f"vehicles {r.vehicles} in commanded Hold: the full law streamed to all, the payload held at "
                      f"({state.x0[0]:.2f}, {state.x0[1]:.2f}, {state.x0[2]:.2f}) m NED")
 
@@ -214,9 +213,7 @@ class LostVehicleRejoin:
             self._say(t, f"rejoin given up ({why}): vehicles stay in their autopilots' hold", error=True)
             return
         self.lost.update(r.vehicles)
-        self.ctrl = self.full_ctrl.degraded([self.ids.index(v) for v in r.vehicles])
-        self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
-        self.ahead = None
+        self._degrade(r.vehicles)  # self.ctrl is the full law since step 2
         left = self._left_alone()  # a pilot's Land or a vehicle not armed is not overridden here either
         self._begin_handover(t, [v for v in self.ids if v not in self.lost])
         self.hold_confirmed.update(left)  # nothing resent to them
@@ -229,28 +226,25 @@ class LostVehicleRejoin:
     def _send_mode(self, t: float, r: Rejoin, vid: int, mode: tuple) -> None:
         r.sent_at_s[vid] = t
         r.sent_ns.setdefault(vid, time.monotonic_ns())  # before the send: an ACK may be in before it returns
-        self.links.send_command(vid, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *mode)
-        self.links.request_message(vid, HEARTBEAT_ID)
+        self.links.send_mode(vid, mode)
         self.counts["rejoin_commands"] += 1
 
     def _resend(self, t: float, r: Rejoin, waiting: list[int], mode: tuple) -> None:
         """The mode command again to each vehicle in ``waiting`` whose last one is REJOIN_RESEND_S old;
         a refusal (an ACK other than ACCEPTED) reported once per vehicle and step."""
         for vid in waiting:
-            ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
-            if (ack is not None and ack[1] >= r.sent_ns.get(vid, 0) and ack[0] != mavlink.MAV_RESULT_ACCEPTED
-                    and vid not in r.refusals):
+            result = self.links.mode_answer_since(vid, r.sent_ns.get(vid, 0))
+            if result not in (None, mavlink.MAV_RESULT_ACCEPTED) and vid not in r.refusals:
                 r.refusals.add(vid)
                 self._say(t, f"vehicle {vid}: mode command refused in rejoin step '{r.step}': "
-                             f"{self.links.refusal(vid, ack[0])}", error=True)
+                             f"{self.links.refusal(vid, result)}", error=True)
             if t - r.sent_at_s.get(vid, -np.inf) >= REJOIN_RESEND_S:
                 self._send_mode(t, r, vid, mode)
 
     def _mode_accepted(self, t: float, r: Rejoin, vid: int) -> bool:
         """The mode command answered ACCEPTED since this step's first one, and still so ``ACK_SETTLE_S``
         after that answer came (PX4's commander may follow its MAVLink receiver's ACCEPTED with a refusal)."""
-        ack = self.links.vehicles[vid].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
-        if not (ack is not None and vid in r.sent_ns and ack[1] >= r.sent_ns[vid] and ack[0] == mavlink.MAV_RESULT_ACCEPTED):
+        if vid not in r.sent_ns or self.links.mode_answer_since(vid, r.sent_ns[vid]) != mavlink.MAV_RESULT_ACCEPTED:
             r.accepted_at_s.pop(vid, None)
             return False
         return t - r.accepted_at_s.setdefault(vid, t) >= ACK_SETTLE_S

@@ -555,6 +555,18 @@ class VehicleLinks:
         """COMMAND_LONG once, not waited for (in flight): its COMMAND_ACK is recorded in ``acks`` as any."""
         self._send(system_id, command_long(system_id, command, *params))
 
+    def send_mode(self, system_id: int, mode: tuple) -> None:
+        """DO_SET_MODE(custom flag, *mode) once, not waited for (in flight), and a HEARTBEAT asked for out of
+        turn (:meth:`request_message`): the vehicle's word for its mode now, not at its next 1 Hz beat."""
+        self.send_command(system_id, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *mode)
+        self.request_message(system_id, mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+
+    def mode_answer_since(self, system_id: int, since_ns: int) -> int | None:
+        """The result of the newest DO_SET_MODE ACK from the vehicle if it came at or after ``since_ns``
+        (monotonic), else None. PX4 answers twice (gcs.autopilots.base.confirm_modes): the newest counts."""
+        ack = self.vehicles[system_id].acks.get(mavlink.MAV_CMD_DO_SET_MODE)
+        return ack[0] if ack is not None and ack[1] >= since_ns else None
+
     def command_all(self, system_ids, command: int, *params: float, what: str, timeout_s: float = COMMAND_TIMEOUT_S,
                     retries: int = COMMAND_RETRIES) -> None:
         """:meth:`command_each`, and VehicleError naming the first vehicle that refused."""

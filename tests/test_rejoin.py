@@ -18,7 +18,7 @@ from gcs.landing import EndSequence
 from gcs.lost_vehicles import LostVehicleHold
 from gcs.rejoin import PRESTREAM_S, REJOIN_AFTER_S, REJOIN_GIVE_UP_S, LostVehicleRejoin
 from gcs.trajectory import Hover
-from gcs.vehicles import RESULT_NAMES, VehicleTelemetry
+from gcs.vehicles import RESULT_NAMES, VehicleLinks, VehicleTelemetry
 from protocol import zenoh_link
 from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, mavlink, px4_custom_mode
 from protocol.system import load_system
@@ -86,6 +86,9 @@ class Vehicles:
     def request_message(self, vid, message_id):
         assert message_id == 0  # a HEARTBEAT, at once
         self.heartbeat(vid)
+
+    send_mode = VehicleLinks.send_mode  # the real ones, on this stand-in's send_command and acks
+    mode_answer_since = VehicleLinks.mode_answer_since
 
     def refusal(self, vid, result):
         return RESULT_NAMES[result]

@@ -398,6 +398,20 @@ def _wait_for_flight_time(plant, proc: subprocess.Popen, flight_time_s: float) -
     assert proc.poll() is None, "\n".join(proc.communicate())[-3000:]  # its outcome is on stdout
 
 
+def _ctrl_c_at(plant, fly_cmd: list[str], flight_time_s: float, **popen):
+    """``gcs fly`` started with ``fly_cmd``, SIGINT once the plant has flown ``flight_time_s``; the process,
+    its stdout and stderr once it has exited (killed after 60 s)."""
+    proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+    try:
+        _wait_for_flight_time(plant, proc, flight_time_s)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc, out, err
+
+
 def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not_needed(tmp_path):
     """Ctrl-C in flight ends the trajectory there and flies the payload back to its stand (disarming
     in the air would drop it); the plant reports it landed, not crashed."""
@@ -407,15 +421,8 @@ def test_ctrl_c_in_flight_lands_the_payload_on_its_stand_and_a_second_one_is_not
                    "--summary", str(tmp_path / "fly.json"), "--mcap", str(tmp_path / "fly.mcap")]
         # Started as a shell starts a background job (`gcs fly ... &`, nohup, a CI runner): SIGINT
         # ignored. Ctrl-C must land the vehicles all the same (gcs.cli.take_sigint).
-        proc = subprocess.Popen(real_time_priority(fly_cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-        try:
-            _wait_for_flight_time(plant, proc, 3.0)
-            proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+        proc, out, err = _ctrl_c_at(plant, real_time_priority(fly_cmd), 3.0,
+                                    preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
         stats = plant.stop()
     assert "interrupted: flying the payload back to its stand" in err, err[-3000:]
     assert "trajectory ended at" in err and "disarming now" not in err, err[-3000:]
@@ -445,14 +452,7 @@ def test_ctrl_c_with_the_vehicles_in_px4s_hold_ends_the_flight_held_and_disarms_
         fly_cmd = [sys.executable, "-m", "gcs.cli", "fly", "--system", "lee2014_px4", "--lockstep", "--bind",
                    f"127.0.0.1:{plant.gcs_port}", "--zenoh-connect", plant.zenoh_endpoint, "--duration", "60",
                    "--lost-after", "1", "-q", "--summary", str(tmp_path / "fly.json")]
-        proc = subprocess.Popen(fly_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            _wait_for_flight_time(plant, proc, 7.0)  # 2 s after the loss and the Hold commands
-            proc.send_signal(signal.SIGINT)
-            out, err = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+        proc, out, err = _ctrl_c_at(plant, fly_cmd, 7.0)  # 2 s after the loss and the Hold commands
         stats = plant.stop()
     assert "interrupted: the vehicles stay in their autopilots' hold" in err, err[-3000:]
     assert "disarming now" not in err and "returning to the stand" not in err, err[-3000:]
