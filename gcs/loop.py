@@ -29,9 +29,12 @@ loop, :mod:`.ground_station`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import select
+import signal
 import sys
+import threading
 import time
 
 import numpy as np
@@ -92,6 +95,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.health = InputHealth(config.stale_after_s, ["payload", "links"] + self.vehicle_names)
         self.ending = False
         self.return_requested = False  # Ctrl-C once: end the trajectory now and land (see run)
+        self.ctrl_c_pending = 0  # SIGINTs counted, not yet taken between cycles (_ctrl_c_between_cycles)
         self.end_held_requested = False  # Ctrl-C with vehicles in their autopilots' hold: end the flight "held"
         self.disarm_at = None
         self.rows = []
@@ -140,38 +144,73 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         autopilots' hold, Ctrl-C ends the flight "held" and disarms nobody.
         """
         outcome = None
-        while outcome is None:
-            try:
-                outcome = self._fly()
-            except KeyboardInterrupt:
-                if self.autopilot_hold:
-                    self.end_held_requested = True  # _fly ends "held" at its next cycle
-                    log.warning("interrupted: the vehicles stay in their autopilots' hold, armed, in the air")
-                elif self.last_phase != zenoh_link.PHASE_FLYING:
-                    outcome = "interrupted"
-                    log.warning("interrupted before take-off: disarming now (the payload is on its stand)")
-                    self._disarm_all()
-                elif self.return_requested:
-                    outcome = "interrupted"
-                    log.warning("interrupted again: disarming now, where the vehicles are")
-                    self._disarm_all()
-                elif self.ending:  # the return began at the trajectory's end (or a rejoin's): go on with it
-                    self.return_requested = True
-                    log.warning("interrupted: already flying the payload back to its stand and landing "
-                                "(Ctrl-C again: disarm now)")
-                else:
-                    self.return_requested = True
-                    log.warning("interrupted: flying the payload back to its stand and landing "
-                                "(Ctrl-C again: disarm now)")
+        with self._ctrl_c_between_cycles():
+            while outcome is None:
+                outcome = self._fly_until_interrupted()
         if self.config.progress:
             print(file=sys.stderr)
         return self._result(outcome)
+
+    @contextlib.contextmanager
+    def _ctrl_c_between_cycles(self):
+        """SIGINT counted by its handler and raised as KeyboardInterrupt by the loop between cycles
+        (:meth:`_take_ctrl_c`), not wherever the signal lands: raised inside a compiled kernel (numba's
+        ``control_kernel.update``) it came out as a SystemError and ended ``gcs fly`` with a traceback, the
+        vehicles left as they were (a CI run's Ctrl-C test). Only where SIGINT would raise KeyboardInterrupt
+        anyway (Python's default handler, in the main thread); elsewhere nothing changes."""
+        if (threading.current_thread() is not threading.main_thread()
+                or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+            yield
+            return
+        signal.signal(signal.SIGINT, self._count_ctrl_c)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    def _count_ctrl_c(self, signum, frame) -> None:
+        self.ctrl_c_pending += 1
+
+    def _take_ctrl_c(self) -> None:
+        """A Ctrl-C counted since the last cycle, as KeyboardInterrupt (see :meth:`_ctrl_c_between_cycles`)."""
+        if self.ctrl_c_pending:
+            self.ctrl_c_pending -= 1
+            raise KeyboardInterrupt
+
+    def _fly_until_interrupted(self) -> str | None:
+        """:meth:`_fly`, and what a Ctrl-C in it does by the flight's state: the outcome, or None to fly on."""
+        try:
+            return self._fly()
+        except KeyboardInterrupt:
+            pass
+        if self.autopilot_hold:
+            self.end_held_requested = True  # _fly ends "held" at its next cycle
+            log.warning("interrupted: the vehicles stay in their autopilots' hold, armed, in the air")
+        elif self.last_phase != zenoh_link.PHASE_FLYING:
+            log.warning("interrupted before take-off: disarming now (the payload is on its stand)")
+            self._disarm_all()
+            return "interrupted"
+        elif self.return_requested:
+            log.warning("interrupted again: disarming now, where the vehicles are")
+            self._disarm_all()
+            return "interrupted"
+        elif self.ending:  # the return began at the trajectory's end (or a rejoin's): go on with it
+            self.return_requested = True
+            log.warning("interrupted: already flying the payload back to its stand and landing "
+                        "(Ctrl-C again: disarm now)")
+        else:
+            self.return_requested = True
+            log.warning("interrupted: flying the payload back to its stand and landing "
+                        "(Ctrl-C again: disarm now)")
+        return None
 
     def _fly(self) -> str:
         """The control loop; returns the plant's outcome ("landed" or "crashed"), or "held"."""
         last_input_ns = time.monotonic_ns()
         while True:
+            self._take_ctrl_c()
             self._wait()
+            self._take_ctrl_c()
             payload, link_sample = self.inputs.latest()
             # a tick is commanded once: a payload sample of a tick already commanded is only stored
             new_payload = (payload.header.seq > self.last_payload_seq

@@ -4,6 +4,10 @@ and with the vehicles in their autopilots' hold ends the flight "held". The flig
 
 from __future__ import annotations
 
+import os
+import signal
+import time
+
 import pytest
 
 from gcs.loop import FlightLoop
@@ -17,7 +21,7 @@ class Interrupted(FlightLoop):
         self.config = type("Config", (), {"progress": False})()
         self.last_phase, self.ending, self.autopilot_hold = phase, ending, list(autopilot_hold)
         self.return_requested = self.end_held_requested = False
-        self.presses, self.disarms = presses, 0
+        self.presses, self.disarms, self.ctrl_c_pending = presses, 0, 0
 
     def _fly(self):
         if self.presses:
@@ -44,3 +48,32 @@ def test_ctrl_c_by_the_flights_state(presses, state, outcome, disarms, return_re
     loop = Interrupted(presses, **state)
     assert loop.run() == outcome
     assert loop.disarms == disarms and loop.return_requested == return_requested
+
+
+class SignalledInFlight(Interrupted):
+    """A real SIGINT to this process in the middle of a cycle (as inside a compiled kernel): counted there,
+    raised as KeyboardInterrupt only where the loop takes it between cycles."""
+
+    def __init__(self):
+        super().__init__(0)
+        self.raised_in_cycle = False
+
+    def _fly(self):
+        if self.return_requested:
+            return "landed"
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)  # the handler runs here; Python's default one would raise KeyboardInterrupt now
+        except KeyboardInterrupt:
+            self.raised_in_cycle = True
+            raise
+        assert self.ctrl_c_pending == 1
+        self._take_ctrl_c()  # the loop's next look between cycles
+        return "not reached"
+
+
+def test_a_sigint_in_mid_cycle_is_taken_between_cycles_and_the_default_handler_restored():
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's main thread
+    loop = SignalledInFlight()
+    assert loop.run() == "landed" and loop.return_requested and not loop.raised_in_cycle
+    assert loop.ctrl_c_pending == 0 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
