@@ -73,7 +73,11 @@ class SignalledInFlight(Interrupted):
 
 
 def test_a_sigint_in_mid_cycle_is_taken_between_cycles_and_the_default_handler_restored():
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # pytest's main thread
-    loop = SignalledInFlight()
-    assert loop.run() == "landed" and loop.return_requested and not loop.raised_in_cycle
-    assert loop.ctrl_c_pending == 0 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Python's own handler, as gcs.cli.take_sigint makes it (a CI runner may start the suite with SIGINT ignored)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        loop = SignalledInFlight()
+        assert loop.run() == "landed" and loop.return_requested and not loop.raised_in_cycle
+        assert loop.ctrl_c_pending == 0 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
