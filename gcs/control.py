@@ -214,6 +214,19 @@ class Controller:
         given = given.ravel()
         return given - self._allocation_pinv @ (self.system.allocation @ given)
 
+    def _internal_bias(self, internal_forces: np.ndarray) -> np.ndarray:
+        """``internal_forces`` as an allocation bias (3n,), checked: finite, shaped (n, 3), and exerting no
+        force or moment on the payload (else they would move it, which is the wrench's job)."""
+        forces = np.asarray(internal_forces, dtype=float)
+        if forces.shape != (self.system.n, 3) or not np.all(np.isfinite(forces)):
+            raise ControlError(f"internal_forces must be finite, shape {(self.system.n, 3)}; got {forces.shape}")
+        bias = forces.ravel()
+        wrench = self.system.allocation @ bias
+        if np.abs(wrench).max() > 1e-6 * max(1.0, np.abs(bias).max()):
+            raise ControlError(f"internal_forces exert a wrench {np.round(wrench, 6)} on the payload: "
+                               "not in the null space of P")
+        return bias
+
     # -- feed-forward along the reference -------------------------------------------
 
     def link_feedforward(self, reference: ReferenceSample) -> LinkFeedforward:
@@ -351,13 +364,17 @@ class Controller:
     # -- the control law -----------------------------------------------------------
 
     def update(self, t: float, state: SystemState, reference: ReferenceSample,
-               feedforward: LinkFeedforward | None = None, lost_link_forces: np.ndarray | None = None) -> Commands:
+               feedforward: LinkFeedforward | None = None, lost_link_forces: np.ndarray | None = None,
+               internal_forces: np.ndarray | None = None) -> Commands:
         """Commands for ``state`` at time ``t`` (s) tracking ``reference`` (sampled at t).
 
         ``feedforward`` may be ``self.link_feedforward(reference)`` computed ahead
         of time (it depends on the reference only); it is computed here otherwise.
         ``lost_link_forces`` (len(lost), 3) N, payload frame: what the links of lost
         vehicles exert, for a :meth:`degraded` controller (default: their hover share).
+        ``internal_forces`` (n, 3) N, payload frame, in the null space of P: added to the
+        allocation, they change how the links share the payload's wrench and not the wrench
+        (:mod:`gcs.internal_forces`). Their rate is not in the feed-forward: keep them slow.
 
         Raises
         ------
@@ -365,8 +382,11 @@ class Controller:
             if the desired thrust of a vehicle vanishes (its attitude is then undefined)
             or a command is not finite.
         """
+        bias = self.allocation_bias(lost_link_forces)
+        if internal_forces is not None:
+            bias = bias + self._internal_bias(internal_forces)
         if self.backend == "compiled":
-            return self._kernel.update(t, state, reference, feedforward, self.allocation_bias(lost_link_forces))
+            return self._kernel.update(t, state, reference, feedforward, bias)
         s = self.system
         m, ml = s.vehicle_mass, self._ml
         R0, W0 = state.R0, state.Omega0
@@ -375,8 +395,7 @@ class Controller:
         omega = project_tangent(q, state.omega)
 
         length = 3 if self.feedforward == "closed_loop" else 1
-        F_d_jet, M_d_jet, mu_d_jet, payload_jets = self._closed_loop_jets(state, reference, length,
-                                                                          self.allocation_bias(lost_link_forces))
+        F_d_jet, M_d_jet, mu_d_jet, payload_jets = self._closed_loop_jets(state, reference, length, bias)
         F_d, M_d, mu_d = F_d_jet[0], M_d_jet[0], mu_d_jet[0]
         q_d_jet = -taylor.normalize(mu_d_jet)
         q_d = q_d_jet[0]

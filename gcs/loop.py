@@ -120,6 +120,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.back_reported: set[int] = set()
         self.back_since: dict[int, float] = {}  # lost vehicle id -> flight time its telemetry came back (gcs.rejoin)
         self.rejoin = None  # a gcs.rejoin.Rejoin under way
+        self.internal = None  # a gcs.internal_forces.InternalForceFade: the law's entry where the links hang (rejoin)
         self.rejoins_given_up = 0
         self.waiting_over_stand = False
         self.last_phase = None
@@ -421,7 +422,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
                 if phase == zenoh_link.PHASE_FLYING and not self.ctrl.lost:  # lost vehicles: the hold's own integral
                     self.integral.update(now.x0 - reference.position, self.period)
                 reference = self.integral.apply(reference)
-            cmd = self.ctrl.update(t_ref, state, reference, feedforward, lost_forces)
+            internal = self.internal.at(t) if self.internal is not None else None
+            cmd = self.ctrl.update(t_ref, state, reference, feedforward, lost_forces, internal)
         except (StateError, ControlError) as exc:
             self.counts["control_errors"] += 1
             log.error("no setpoint this cycle: %s", exc)

@@ -6,7 +6,7 @@ A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system
 ``autopilots``, ``links``, ``ctrl`` (replaced by the degraded controller), ``estimate``,
 ``trajectory`` (replaced by the hold), ``ending``, ``disarm_at``, ``period``, ``lost``, ``lost_events``,
 ``back_reported``, ``autopilot_hold``, ``hold_confirmed``, ``hold_commanded_at``, ``hold_first_sent_ns``,
-``hold_refusals``, ``handed_at``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``counts`` and
+``hold_refusals``, ``handed_at``, ``internal``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``counts`` and
 ``_say``. README "Faults" says what it can and cannot hold.
 """
 
@@ -88,6 +88,7 @@ class LostVehicleHold:
     def _degrade(self, vehicles: list[int]) -> None:
         """The law for the vehicles left once ``vehicles`` no longer obey (``Controller.degraded``)."""
         self.ctrl = self.ctrl.degraded([self.ids.index(v) for v in vehicles])
+        self.internal = None  # a rejoin's entry (gcs.rejoin), for the full law only
         # Lost links' forces, NED, from their assumed hover share; corrected by _estimate_lost_link_forces.
         self.lost_force = self.ctrl.lost_link_forces() @ self.estimate[1].R0.T
         self.ahead = None  # prepared with the old allocation

@@ -14,9 +14,11 @@ the vehicles before the next:
    step: tests/test_faults.py). A commanded Hold is the user's intention
    (``UserModeIntention::change``) and stays.
 2. **The full law streamed to all**, for the payload held where it is (its measured position and
-   heading), for ``PRESTREAM_S``: PX4 takes OFFBOARD only with the offboard signal
-   (``OffboardChecks::checkAndReport``), as at the set-up (:mod:`gcs.autopilots.px4`). A HEARTBEAT is
-   asked of the vehicle back: should it show OFFBOARD (its Hold did not take), step 3 comes at once.
+   heading), with the internal forces that make its desired link directions the measured ones
+   (:mod:`gcs.internal_forces`; faded out over ``INTERNAL_FADE_S`` from step 3 on), for ``PRESTREAM_S``:
+   PX4 takes OFFBOARD only with the offboard signal (``OffboardChecks::checkAndReport``), as at the
+   set-up (:mod:`gcs.autopilots.px4`). A HEARTBEAT is asked of the vehicle back: should it show
+   OFFBOARD (its Hold did not take), step 3 comes at once.
 3. **OFFBOARD commanded to all at once**, resent every ``REJOIN_RESEND_S`` to any whose HEARTBEAT
    since the command does not show it yet (one asked for out of turn after each send; the last one
    from before the loss showed OFFBOARD too).
@@ -34,7 +36,7 @@ commanded Hold again and the flight ends "held", as without the link back. So do
 rejoin. A vehicle silent again is lost again, as the first time, and that too is the flight's one try.
 
 A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``ids``, ``autopilots``, ``links``,
-``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``ahead``, ``autopilot_hold``, ``estimate``, ``trajectory``,
+``system``, ``ctrl``, ``full_ctrl``, ``lost``, ``lost_force``, ``ahead``, ``internal``, ``autopilot_hold``, ``estimate``, ``trajectory``,
 ``stand``, ``lost_events``, ``counts``, ``back_since``, ``rejoin``, ``rejoins_given_up``, ``return_requested``,
 ``end_held_requested``, ``_begin_handover``, ``_degrade``, ``_command_hold``, ``_return_to_stand`` and ``_say``.
 """
@@ -48,6 +50,7 @@ import numpy as np
 
 from protocol.mavlink_link import mavlink
 
+from .internal_forces import InternalForceFade, matching_internal_forces
 from .trajectory import Hover, ReturnToRest, yaw_of
 
 # The lost vehicle's telemetry back this long, without a gap of stale_after_s, before it is taken back.
@@ -63,6 +66,9 @@ REJOIN_RESEND_S = 0.5
 # own result (gcs.autopilots.base.confirm_modes); an ACCEPTED that has stood this long (flight time)
 # has had the second one's time.
 ACK_SETTLE_S = 0.2
+# The law takes the links over where they hang (their directions 20-45 degrees from its own after a
+# PX4 Hold) and turns them to its own directions over this long (flight time) from the OFFBOARD command.
+INTERNAL_FADE_S = 6.0
 # A step not confirmed in this long gives the rejoin up (flight time).
 REJOIN_GIVE_UP_S = 5.0
 # The return from where the payload was held: the degree-9 rest-to-rest move peaks at 2.46 times its
@@ -174,6 +180,11 @@ class LostVehicleRejoin:
         self.ahead = None  # prepared with the degraded allocation
         state = self.estimate[1]
         self.trajectory = Hover(position=tuple(float(x) for x in state.x0), yaw_rad=yaw_of(state.R0))
+        forces = matching_internal_forces(self.system, state.R0, state.q)
+        self.internal = InternalForceFade(forces, INTERNAL_FADE_S) if forces is not None else None
+        if forces is None:
+            self._say(t, "the links do not hang as a payload at rest would (a tension near zero): the law takes "
+                         "them over with its own directions", error=True)
         self.rejoin = Rejoin(vehicles=r.vehicles, step=PRESTREAM_STEP, since_s=t)
         for vid in r.vehicles:  # a HEARTBEAT now: if the commanded Hold did not take, it shows OFFBOARD
             self.rejoin.sent_ns[vid] = time.monotonic_ns()
@@ -184,6 +195,8 @@ class LostVehicleRejoin:
     def _command_flying_mode(self, t: float) -> None:
         r = self.rejoin
         self.rejoin = Rejoin(vehicles=r.vehicles, step=OFFBOARD_STEP, since_s=t)
+        if self.internal is not None:
+            self.internal.start_s = t  # the vehicles fly the law from about now: its own directions in INTERNAL_FADE_S
         self.hold_confirmed.clear()
         for vid in self.ids:
             self._send_mode(t, self.rejoin, vid, self.autopilots[vid].flying_mode)

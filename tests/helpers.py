@@ -101,3 +101,8 @@ def attitude_error_growth(log) -> float:
     of a figure-eight against the same stretch of the eight one period earlier, [5, 10] s."""
     return (tracking_errors(log, 15.0, 20.0).vehicle_attitude_error_rms_rad
             / tracking_errors(log, 5.0, 10.0).vehicle_attitude_error_rms_rad)
+
+
+def angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angle, in degrees, between unit vectors along the last axis of ``a`` and ``b``."""
+    return np.degrees(np.arccos(np.clip(np.einsum("...i,...i->...", a, b), -1.0, 1.0)))

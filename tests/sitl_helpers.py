@@ -24,6 +24,8 @@ from protocol import zenoh_link
 from protocol.mavlink_link import PX4_AUTO, PX4_AUTO_LOITER, PX4_OFFBOARD, px4_custom_mode
 from protocol.system import load_system
 
+from .helpers import angles_deg
+
 # How long a plant may take to get ready: on a cold numba cache it compiles its kernels first
 # (about 20 s alone, 40 s beside another compiling process on 2 cores).
 PLANT_STARTUP_TIMEOUT_S = 300.0
@@ -230,12 +232,14 @@ def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_wit
     assert len(settled) > 700 and np.ptp(settled, axis=0).max() < settled_within_m, np.ptp(settled, axis=0)
 
 
-def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple = (), rejoin_error_m: float = 0.25) -> None:
+def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple, rejoin_error_m: float) -> None:
     """:func:`_fly_a_lost_px4` with the rejoin (gcs.rejoin): vehicle 2, back for 1 s at 12 s, is commanded
     Hold, then the full law is streamed to all and OFFBOARD commanded to all; the payload is flown from
-    where it was held back to its stand and landed, all three disarmed. From the switch on the payload
-    stays within ``rejoin_error_m`` of its reference, and vehicle 2 shows no OFFBOARD before the command
-    (its failsafe's Hold would have given way to the first setpoint)."""
+    where it was held back to its stand and landed, all three disarmed. The law takes the links over
+    where they hang (gcs.internal_forces): in the stream's first second it wants them within 5 degrees
+    of where they are (measured 1.0-2.4 degrees; 19.8 without). From the switch on the payload stays
+    within ``rejoin_error_m`` of its reference, and vehicle 2 shows no OFFBOARD before the command (its
+    failsafe's Hold would have given way to the first setpoint)."""
     summary, plant, log = _fly_a_lost_px4(out, plant_args, rejoin=True)
     assert summary["outcome"] == "landed", summary["input_events"]
     [lost] = summary["lost_vehicles"]
@@ -246,7 +250,11 @@ def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple = (), rejoin_
     offboard = px4_custom_mode(PX4_OFFBOARD, 0)
     assert [(v["mode"], v["armed"]) for v in plant["vehicles"]] == [(offboard, False)] * 3
     assert log.tension[log.t >= 5.0].min() > 1.0, log.tension[log.t >= 5.0].min()
-    after = log.t >= lost["rejoined_at_s"] - 0.5  # the reference is the hold where the payload is from 12.2 s
+    [streamed_at] = [t for t, text in summary["input_events"] if "in commanded Hold: the full law streamed" in text]
+    first_second = (log.t >= streamed_at) & (log.t < streamed_at + 1.0)
+    link_error_deg = angles_deg(log.q[first_second], log.q_des[first_second]).max()
+    assert link_error_deg < 5.0, link_error_deg
+    after = log.t >= streamed_at  # the reference is the hold where the payload is from then on
     error = np.linalg.norm(log.x0[after] - log.x0_des[after], axis=1)
     assert error.max() < rejoin_error_m, error.max()
     modes = mode_timeline(out / "telemetry.tlog")

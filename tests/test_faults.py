@@ -250,7 +250,7 @@ def test_a_lost_px4_held_by_px4s_own_hold_is_rejoined_when_its_link_is_back_and_
     gcs.rejoin): taken back at 12 s, all three in OFFBOARD at 12.7 s, the payload flown 8.4 m home in
     13.7 s and landed. Measured (2026-12-25): within 7.5 cm of its reference from the switch on (limit
     25 cm), tensions above 3.0 N. Before: the flight ended held, the link back or not."""
-    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-rejoined")
+    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-rejoined", (), rejoin_error_m=0.06)  # measured 3.3-3.4 cm (7.5-7.7 before gcs.internal_forces)
 
 
 def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path):

@@ -14,9 +14,10 @@ import pytest
 from gcs.autopilots.px4 import PX4
 from gcs.control import Controller
 from gcs.flight import FlyConfig
+from gcs.internal_forces import null_space_projector
 from gcs.landing import EndSequence
 from gcs.lost_vehicles import LostVehicleHold
-from gcs.rejoin import PRESTREAM_S, REJOIN_AFTER_S, REJOIN_GIVE_UP_S, LostVehicleRejoin
+from gcs.rejoin import INTERNAL_FADE_S, PRESTREAM_S, REJOIN_AFTER_S, REJOIN_GIVE_UP_S, LostVehicleRejoin
 from gcs.trajectory import Hover
 from gcs.vehicles import RESULT_NAMES, VehicleLinks, VehicleTelemetry
 from protocol import zenoh_link
@@ -27,6 +28,19 @@ SYSTEM = load_system("lee2014_px4")
 HOLD = px4_custom_mode(PX4_AUTO, PX4_AUTO_LOITER)
 OFFBOARD = px4_custom_mode(PX4_OFFBOARD, 0)
 PERIOD_S = 0.005
+
+
+def held_links(system, spread_n: float = 3.0) -> np.ndarray:
+    """Link directions (n, 3) NED of a level payload at rest whose links share its weight with internal
+    forces (of a null-space vector of P) pulling ``spread_n`` N outwards, as vehicles that stopped apart:
+    not the minimum-norm allocation's directions."""
+    p = system.allocation
+    weight = np.concatenate([-system.payload_mass * system.gravity * np.array([0.0, 0.0, 1.0]), np.zeros(3)])
+    outwards = system.attach * [1.0, 1.0, 0.0]
+    outwards = spread_n * outwards / np.linalg.norm(outwards, axis=1)[:, None]
+    internal = null_space_projector(system) @ outwards.ravel()
+    mu = (np.linalg.pinv(p) @ weight + internal).reshape(system.n, 3)
+    return -mu / np.linalg.norm(mu, axis=1)[:, None]
 
 
 class Vehicles:
@@ -114,7 +128,8 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
         self.ahead = "prepared"
         self.stand = np.array([0.0, 4.2, -0.5])
         self.held_at = np.array([0.95, -4.1, -0.54])
-        self.estimate = (11.0, SimpleNamespace(x0=self.held_at, R0=np.eye(3)))
+        self.estimate = (11.0, SimpleNamespace(x0=self.held_at, R0=np.eye(3), q=held_links(SYSTEM)))
+        self.internal = None
         self.trajectory = Hover(position=tuple(self.held_at + 0.3))  # the payload law's hold, not where it hangs
         self.lost_events = [dict(vehicles=[2], at_s=5.0, remaining=[1, 3])]
         self.counts = dict(hold_commands=0, rejoin_commands=0)
@@ -149,7 +164,14 @@ def test_the_rejoin_commands_hold_then_streams_the_full_law_then_offboard_for_al
     assert loop.lost == set() and loop.ctrl is loop.full_ctrl and loop.lost_force is None and loop.ahead is None
     assert loop.trajectory == Hover(position=tuple(loop.held_at), yaw_rad=0.0)  # held where it is, not at the hold
     assert loop.links.sent == [(2, (PX4_AUTO, PX4_AUTO_LOITER))]
+    # taken over where the links hang: internal forces held in full until the OFFBOARD command
+    held = loop.internal.at(12.25)
+    assert np.abs(SYSTEM.allocation @ held.ravel()).max() < 1e-9 and np.abs(held).max() > 1.0
     t = loop.fly(12.2 + PRESTREAM_S + 0.02, t0=12.25)
+    offboard_at = loop.internal.start_s
+    assert offboard_at == pytest.approx(12.2 + PRESTREAM_S, abs=0.011)  # faded from the OFFBOARD command on
+    np.testing.assert_allclose(loop.internal.at(offboard_at + INTERNAL_FADE_S / 2), held / 2, atol=1e-12)
+    assert loop.internal.at(offboard_at + INTERNAL_FADE_S) is None
     assert sorted(loop.links.sent[1:]) == [(1, (PX4_OFFBOARD, 0)), (2, (PX4_OFFBOARD, 0)), (3, (PX4_OFFBOARD, 0))]
     assert loop.rejoin is None and loop.autopilot_hold == [] and loop.ending  # all in OFFBOARD: the return
     distance = np.linalg.norm(loop.held_at - loop.stand)
@@ -174,6 +196,7 @@ def test_a_refused_offboard_is_reported_resent_and_the_rejoin_given_up_with_hold
     assert {vid for vid, mode in loop.links.sent[-3:]} == {1, 2, 3}
     assert all(loop.links.vehicles[vid].custom_mode == HOLD for vid in (1, 2, 3))
     assert loop.lost == {2} and loop.ctrl.lost == (1,) and loop.autopilot_hold == [1, 3] and not loop.ending
+    assert loop.internal is None  # the full law's entry, gone with it
     assert "not confirmed" in loop.lost_events[0]["rejoin_given_up"]
     sent = len(loop.links.sent)
     loop.fly(30.0, t0=20.0)  # the link still up: one try a flight
