@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly_p.add_argument("--no-rejoin", action="store_true",
                        help="vehicles handed to their autopilots' Hold after a loss stay there when the lost one's "
                             "link comes back (default: all are taken back to OFFBOARD and the payload is landed)")
+    fly_p.add_argument("--held-wait", type=float, default=60.0, metavar="S",
+                       help="vehicles still in their autopilots' Hold at the flight's end: how long to go on waiting "
+                            "for the lost one's link, to rejoin and land them (default 60; 0: end held at once)")
     fly_p.add_argument("--arm-timeout", type=float, default=60.0, metavar="S",
                        help="how long refused arming is retried, every second (default 60)")
     fly_p.add_argument("--estimate-wait", type=float, default=120.0, metavar="S",
@@ -245,7 +248,7 @@ def _fly_with(args, system, tlog: str | None) -> int:
         connect_timeout_s=args.connect_timeout,
         feedforward=args.feedforward, tlog_path=tlog, progress=not args.quiet, compensate_s=args.compensate / 1e3,
         lockstep=args.lockstep, **_input_waits(args), lost_after_s=args.lost_after, land_wait_s=args.land_wait,
-        rejoin=not args.no_rejoin,
+        rejoin=not args.no_rejoin, held_wait_s=args.held_wait,
         arm_timeout_s=args.arm_timeout, estimate_wait_s=args.estimate_wait,
         max_input_age_s=args.max_input_age, stale_after_s=args.stale_after,
         signing_key_file=args.signing_key, give_signing_key=args.give_signing_key,

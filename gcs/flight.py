@@ -56,6 +56,7 @@ class FlyConfig:
                                           # (None: input_wait_s); see _complete_tick
     lost_after_s: float = 3.0      # a vehicle silent this long is lost: hold (see FlightLoop._check_lost)
     rejoin: bool = True            # vehicles held by their autopilots taken back when the lost one's link returns (gcs.rejoin)
+    held_wait_s: float = 60.0      # a held flight that could still rejoin waits this long past its end for the link
     hold_stop_s: float = 2.0       # how long the payload takes to come smoothly to a stop for that hold
     land_wait_s: float = 10.0      # longest wait over the stand for the payload to settle before disarming
     arm_timeout_s: float = 60.0    # how long refused arming is retried (ArduCopter SITL: ~20 s of pre-arm failures)

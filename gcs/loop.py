@@ -122,6 +122,7 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
         self.rejoin = None  # a gcs.rejoin.Rejoin under way
         self.internal = None  # a gcs.internal_forces.InternalForceFade: the law's entry where the links hang (rejoin)
         self.rejoins_given_up = 0
+        self.held_wait_said = False  # "waiting past the flight's end for a lost link" said (gcs.lost_vehicles)
         self.waiting_over_stand = False
         self.last_phase = None
         self.plant_present = inputs.presence.ready  # the plant's liveliness token seen (Zenoh reaches it: router, network, plant)
@@ -280,7 +281,8 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
             if self.autopilot_hold:
                 # Their autopilots hold them; nothing brings the payload back to its stand or lands it
                 # unless the lost vehicle's link comes back (gcs.rejoin). The flight ends when it would
-                # have (or on Ctrl-C), nobody disarmed; a rejoin under way is finished or given up first,
+                # have (up to --held-wait later while a rejoin is possible; or on Ctrl-C), nobody disarmed;
+                # a rejoin under way is finished or given up first,
                 # and each vehicle's hold is confirmed by its HEARTBEAT first (or HELD_END_AFTER_S has
                 # passed since the handover, its command resent meanwhile).
                 if self.end_held_requested and self.rejoin is not None:

@@ -6,7 +6,7 @@ A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system
 ``autopilots``, ``links``, ``ctrl`` (replaced by the degraded controller), ``estimate``,
 ``trajectory`` (replaced by the hold), ``ending``, ``disarm_at``, ``period``, ``lost``, ``lost_events``,
 ``back_reported``, ``autopilot_hold``, ``hold_confirmed``, ``hold_commanded_at``, ``hold_first_sent_ns``,
-``hold_refusals``, ``handed_at``, ``internal``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``counts`` and
+``hold_refusals``, ``handed_at``, ``internal``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``held_wait_said``, ``counts``, ``_may_rejoin`` and
 ``_say``. README "Faults" says what it can and cannot hold.
 """
 
@@ -53,8 +53,7 @@ class LostVehicleHold:
         for vid in sorted(self.lost - self.back_reported):
             if ages[f"vehicle {vid}"] <= cfg.stale_after_s:
                 self.back_reported.add(vid)
-                how = ("rejoined if it stays (gcs.rejoin)" if self.config.rejoin and self.autopilot_hold
-                       and not self.rejoins_given_up and not self.end_held_requested
+                how = ("rejoined if it stays (gcs.rejoin)" if self._may_rejoin()
                        else "not rejoined (lost for the rest of the flight)")
                 self._say(t, f"vehicle {vid} telemetry back; {how}")
         newly = [vid for vid in self.ids if vid not in self.lost and ages[f"vehicle {vid}"] > cfg.lost_after_s]
@@ -153,10 +152,21 @@ class LostVehicleHold:
 
     def _held_flight_over(self, t: float) -> bool:
         """With vehicles in their autopilots' hold: the flight ends when it would have (trajectory, return
-        and hold times) or on Ctrl-C, once no rejoin is under way and each hold is confirmed by a HEARTBEAT
-        (or HELD_END_AFTER_S after the handover, its command resent meanwhile)."""
+        and hold times), or ``held_wait_s`` later while the lost vehicles could still be rejoined
+        (gcs.rejoin: their link may yet come back, and then they are landed), or on Ctrl-C; once no
+        rejoin is under way and each hold is confirmed by a HEARTBEAT (or HELD_END_AFTER_S after the
+        handover, its command resent meanwhile)."""
+        cfg = self.config
         confirmed = set(self.autopilot_hold) <= self.hold_confirmed or t >= self.handed_at + HELD_END_AFTER_S
-        due = self.end_held_requested or t >= self.config.duration_s + self.config.return_s + self.config.hold_s
+        end = cfg.duration_s + cfg.return_s + cfg.hold_s
+        if self._may_rejoin() and t >= end and cfg.held_wait_s > 0:
+            if not self.held_wait_said:
+                self.held_wait_said = True
+                self._say(t, f"flight time over with vehicles {self.autopilot_hold} in their autopilots' hold: waiting "
+                             f"up to {cfg.held_wait_s:g} s for vehicle(s) {sorted(self.lost)} to come back, to rejoin and "
+                             "land them (--held-wait; Ctrl-C ends the flight held)")
+            end += cfg.held_wait_s
+        due = self.end_held_requested or t >= end
         return self.rejoin is None and confirmed and due
 
     def _estimate_lost_link_forces(self, state: SystemState, reference) -> np.ndarray:

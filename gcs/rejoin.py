@@ -95,10 +95,16 @@ class Rejoin:
 class LostVehicleRejoin:
     """FlightLoop's taking back of vehicles held by their autopilots (see the module docstring)."""
 
+    def _may_rejoin(self) -> bool:
+        """Vehicles are in their autopilots' hold and could still be taken back: rejoins are on, none was
+        given up (one try a flight), no Ctrl-C asked for the end, and every autopilot has a flying mode."""
+        return (self.config.rejoin and bool(self.autopilot_hold) and not self.end_held_requested
+                and not self.rejoins_given_up
+                and all(getattr(self.autopilots.get(v), "flying_mode", None) is not None for v in self.ids))
+
     def _check_rejoin(self, t: float, ages: dict) -> None:
         """Watch the lost vehicles' telemetry and move the rejoin on by a step when its condition is met."""
-        if (not self.config.rejoin or not self.autopilot_hold or self.end_held_requested or self.rejoins_given_up
-                or any(getattr(self.autopilots.get(v), "flying_mode", None) is None for v in self.ids)):
+        if not self._may_rejoin():
             return  # one try a flight: given up, the vehicles stay in their hold
         for vid in self.lost:
             if ages[f"vehicle {vid}"] <= self.config.stale_after_s:

@@ -200,11 +200,11 @@ def tlog_stamps(tlog) -> tuple[dict, dict]:
     return telemetry, setpoints
 
 
-def _fly_a_lost_px4(out: Path, plant_args: tuple, rejoin: bool) -> tuple[dict, dict, FlightLog]:
-    """lee2014_px4, 14 s from the figure-eight's start, vehicle 2 silent from 4 s for 7 s and declared
-    lost at COM_OF_LOSS_T (1 s), when its failsafe takes it to Hold: the two left are handed to Hold as
-    well (gcs.lost_vehicles). Its telemetry is back at 11 s. The summary, the plant's stats and the log."""
-    summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=14.0,
+def _fly_a_lost_px4(out: Path, plant_args: tuple, rejoin: bool, duration_s: float = 14.0) -> tuple[dict, dict, FlightLog]:
+    """lee2014_px4, ``duration_s`` from the figure-eight's start, vehicle 2 silent from 4 s for 7 s and
+    declared lost at COM_OF_LOSS_T (1 s), when its failsafe takes it to Hold: the two left are handed to
+    Hold as well (gcs.lost_vehicles). Its telemetry is back at 11 s. The summary, the plant's stats and the log."""
+    summary = run_demo(DemoConfig(system=load_system("lee2014_px4"), system_name="lee2014_px4", duration_s=duration_s,
                                   lockstep=True, out=out, plots=False, record_mcap=False, progress=False,
                                   plant_args=plant_args, impair="v2.blackout=4+7", initial_position=(0.0, 4.2, -0.5),
                                   fly_options={"lost_after_s": 1.0, "rejoin": rejoin}))
@@ -232,16 +232,19 @@ def fly_and_check_a_lost_px4_held(out: Path, plant_args: tuple = (), settled_wit
     assert len(settled) > 700 and np.ptp(settled, axis=0).max() < settled_within_m, np.ptp(settled, axis=0)
 
 
-def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple, rejoin_error_m: float) -> None:
+def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple, rejoin_error_m: float, duration_s: float = 14.0) -> None:
     """:func:`_fly_a_lost_px4` with the rejoin (gcs.rejoin): vehicle 2, back for 1 s at 12 s, is commanded
     Hold, then the full law is streamed to all and OFFBOARD commanded to all; the payload is flown from
     where it was held back to its stand and landed, all three disarmed. The law takes the links over
     where they hang (gcs.internal_forces): in the stream's first second it wants them within 5 degrees
     of where they are (measured 1.0-2.4 degrees; 19.8 without). From the switch on the payload stays
     within ``rejoin_error_m`` of its reference, and vehicle 2 shows no OFFBOARD before the command (its
-    failsafe's Hold would have given way to the first setpoint)."""
-    summary, plant, log = _fly_a_lost_px4(out, plant_args, rejoin=True)
+    failsafe's Hold would have given way to the first setpoint). A flight whose time (``duration_s``, the 4 s
+    return and 1 s hold) is over before 11 s waits for the link past it (``--held-wait``), and says so."""
+    summary, plant, log = _fly_a_lost_px4(out, plant_args, rejoin=True, duration_s=duration_s)
     assert summary["outcome"] == "landed", summary["input_events"]
+    waited = [t for t, text in summary["input_events"] if "waiting up to 60 s for vehicle(s) [2]" in text]
+    assert waited == ([duration_s + 5.0] if duration_s + 5.0 < 11.0 else []), summary["input_events"]
     [lost] = summary["lost_vehicles"]
     # back at 11 s, 1 s steady, the Hold's ACK (0.2 s), 0.5 s of stream, a HEARTBEAT showing OFFBOARD
     assert 12.7 <= lost["rejoined_at_s"] <= 15.0, lost

@@ -247,10 +247,13 @@ def test_a_lost_px4_and_the_two_left_are_held_by_px4s_own_hold(tmp_path):
 
 def test_a_lost_px4_held_by_px4s_own_hold_is_rejoined_when_its_link_is_back_and_the_payload_landed(tmp_path):
     """The same loss, and vehicle 2's telemetry back at 11 s (tests.sitl_helpers.fly_and_check_a_lost_px4_rejoined,
-    gcs.rejoin): taken back at 12 s, all three in OFFBOARD at 12.7 s, the payload flown 8.4 m home in
-    13.7 s and landed. Measured (2026-12-25): within 7.5 cm of its reference from the switch on (limit
-    25 cm), tensions above 3.0 N. Before: the flight ended held, the link back or not."""
-    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-rejoined", (), rejoin_error_m=0.06)  # measured 3.3-3.4 cm (7.5-7.7 before gcs.internal_forces)
+    gcs.rejoin), after the flight's own time: it waits for it, takes all three back at 12 s, all in
+    OFFBOARD at 12.7 s, and flies the payload 8.4 m home in 13.7 s and lands it. Measured (2026-12-25,
+    fourteenth session): within 3.3-3.4 cm of its reference from the stream on (limit 6 cm; 7.6 cm
+    without gcs.internal_forces), tensions above 3.6 N. Before the rejoin: the flight ended held."""
+    # the flight's time over at 10.5 s, before the link is back at 11 s: it waits for it (--held-wait)
+    fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-rejoined", (), rejoin_error_m=0.06,  # measured 3.3-3.4 cm
+                                      duration_s=5.5)                                      # (7.5-7.7 before gcs.internal_forces)
 
 
 def test_lockstep_runs_with_lost_packets_and_samples_repeat_bit_for_bit(tmp_path):

@@ -123,6 +123,7 @@ class Loop(LostVehicleHold, LostVehicleRejoin, EndSequence):
         self.lost, self.autopilot_hold, self.hold_confirmed = {2}, [1, 3], {1, 3}
         self.lost_force = np.zeros((1, 3))
         self.back_since, self.back_reported, self.rejoin, self.rejoins_given_up = {}, set(), None, 0
+        self.held_wait_said = False
         self.return_requested = self.end_held_requested = self.ending = False
         self.disarm_at = None
         self.ahead = "prepared"
@@ -346,10 +347,30 @@ def test_a_keeps_handing_to_hold_needs_a_heartbeat_from_after_the_command():
     ({1, 3}, 5.0, 18.0, False),  # before its time
 ])
 def test_a_held_flight_ends_at_its_time_once_each_hold_is_confirmed(confirmed, handed_at, at, over):
-    loop = Loop()  # 20 s trajectory, 4 s return, 1 s hold: due at 25 s; here as if due at 19 s
+    loop = Loop(rejoin=False)  # 20 s trajectory, 4 s return, 1 s hold: due at 25 s; here as if due at 19 s
     loop.config.duration_s = 14.0
     loop.hold_confirmed, loop.handed_at = set(confirmed), handed_at
     assert loop._held_flight_over(at) == over
+
+
+@pytest.mark.parametrize("why_not", [None, "given up", "ctrl-c", "no wait"])
+def test_a_held_flight_that_could_still_rejoin_waits_past_its_time_for_the_link(why_not):
+    """Due at 19 s (as above): with vehicle 2 still lost and a rejoin possible it waits --held-wait more
+    (said once), unless the rejoin was given up, Ctrl-C asked for the end, or the wait is 0."""
+    loop = Loop(held_wait_s=0.0 if why_not == "no wait" else 30.0)
+    loop.config.duration_s = 14.0
+    if why_not == "given up":
+        loop.rejoins_given_up = 1
+    elif why_not == "ctrl-c":
+        loop.end_held_requested = True
+    assert loop._held_flight_over(18.9) == (why_not == "ctrl-c")  # Ctrl-C ends it at once
+    if why_not is not None:
+        assert loop._held_flight_over(19.0) and not loop.events
+        return
+    assert not loop._held_flight_over(19.0) and not loop._held_flight_over(48.9)
+    assert loop._held_flight_over(49.0)
+    [(at, said)] = loop.events
+    assert at == 19.0 and "waiting up to 30 s for vehicle(s) [2]" in said
 
 
 @pytest.mark.parametrize("change", ["landing", "rebooted"])
