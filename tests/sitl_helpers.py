@@ -237,7 +237,7 @@ def fly_and_check_a_lost_px4_rejoined(out: Path, plant_args: tuple, rejoin_error
     Hold, then the full law is streamed to all and OFFBOARD commanded to all; the payload is flown from
     where it was held back to its stand and landed, all three disarmed. The law takes the links over
     where they hang (gcs.internal_forces): in the stream's first second it wants them within 5 degrees
-    of where they are (measured 1.0-2.4 degrees; 19.8 without). From the switch on the payload stays
+    of where they are (measured 1.0-1.8 degrees; 19.8-21.4 without). From the switch on the payload stays
     within ``rejoin_error_m`` of its reference, and vehicle 2 shows no OFFBOARD before the command (its
     failsafe's Hold would have given way to the first setpoint). A flight whose time (``duration_s``, the 4 s
     return and 1 s hold) is over before 11 s waits for the link past it (``--held-wait``), and says so."""

@@ -197,5 +197,5 @@ def test_three_px4s_one_lost_held_in_px4s_own_hold_then_rejoined_and_landed(tmp_
     (2026-12-25): the hold settled within 4 s of the loss, within 1.5 cm over [15, 19] s when left held;
     rejoined at 13.2 s, within 9.9 cm of the reference from the switch on (limit 25 cm), landed, tensions
     above 3.2 N; 26 s here. Only the rejoin is flown here: the held end is the same code as emulated."""
-    # measured 4.9, 6.3 cm (8.5-9.9 before gcs.internal_forces)
+    # measured 4.9, 5.0, 5.8, 6.3 cm (8.5-9.9, 9.3 before gcs.internal_forces)
     fly_and_check_a_lost_px4_rejoined(tmp_path / "px4-lost", ("--firmware", "px4"), rejoin_error_m=0.12)
