@@ -281,10 +281,10 @@ class FlightLoop(InputWaiting, EndSequence, LostVehicleHold, LostVehicleRejoin):
             if self.autopilot_hold:
                 # Their autopilots hold them; nothing brings the payload back to its stand or lands it
                 # unless the lost vehicle's link comes back (gcs.rejoin). The flight ends when it would
-                # have (up to --held-wait later while a rejoin is possible; or on Ctrl-C), nobody disarmed;
-                # a rejoin under way is finished or given up first,
-                # and each vehicle's hold is confirmed by its HEARTBEAT first (or HELD_END_AFTER_S has
-                # passed since the handover, its command resent meanwhile).
+                # have (up to --held-wait later while a rejoin is possible; or on Ctrl-C), nobody
+                # disarmed; a rejoin under way is finished or given up first, and each vehicle's hold is
+                # confirmed by its HEARTBEAT first (or HELD_END_AFTER_S has passed since the handover,
+                # its command resent meanwhile).
                 if self.end_held_requested and self.rejoin is not None:
                     self._give_up_rejoin(t, "interrupted")
                 if self.rejoin is None:

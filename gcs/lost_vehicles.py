@@ -6,8 +6,9 @@ A mixin of :class:`gcs.loop.FlightLoop`: it uses the loop's ``config``, ``system
 ``autopilots``, ``links``, ``ctrl`` (replaced by the degraded controller), ``estimate``,
 ``trajectory`` (replaced by the hold), ``ending``, ``disarm_at``, ``period``, ``lost``, ``lost_events``,
 ``back_reported``, ``autopilot_hold``, ``hold_confirmed``, ``hold_commanded_at``, ``hold_first_sent_ns``,
-``hold_refusals``, ``handed_at``, ``internal``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``, ``held_wait_said``, ``counts``, ``_may_rejoin`` and
-``_say``. README "Faults" says what it can and cannot hold.
+``hold_refusals``, ``handed_at``, ``internal``, ``rejoin``, ``rejoins_given_up``, ``end_held_requested``,
+``held_wait_said``, ``counts``, ``_may_rejoin`` (gcs.rejoin) and ``_say``. README "Faults" says what it can
+and cannot hold.
 """
 
 from __future__ import annotations

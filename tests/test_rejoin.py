@@ -402,3 +402,13 @@ def test_a_short_gap_in_the_hold_step_is_ridden_through_and_silence_in_the_strea
     loop.fly(20.0, t0=13.0)  # back again for good: one try a flight
     assert loop.rejoin is None and (PX4_OFFBOARD, 0) not in [mode for _, mode in loop.links.sent[sent:]]
     assert (PX4_OFFBOARD, 0) not in [mode for _, mode in loop.links.sent]
+
+
+def test_links_that_do_not_hang_as_at_rest_are_taken_over_with_the_laws_own_directions_and_said():
+    loop = Loop()
+    q = held_links(SYSTEM)
+    q[1] = -q[1]  # link 2 as if it pushed: no tensions hold the payload with these directions
+    loop.estimate = (11.0, SimpleNamespace(x0=loop.held_at, R0=np.eye(3), q=q))
+    loop.fly(12.25)
+    assert loop.rejoin.step == "prestream" and loop.internal is None
+    assert any("do not hang as a payload at rest" in text for _, text in loop.events)
