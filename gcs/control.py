@@ -148,7 +148,7 @@ class Controller:
         p = system.allocation
         # Minimum-norm allocation P^T (P P^T)^-1, computed once (P is constant). The allocation is
         # mu_body = pinv [F; M] + bias; the bias is zero unless vehicles are lost (degraded()).
-        self._allocation_pinv = _minimum_norm_pinv(p)
+        self._allocation_pinv = minimum_norm_pinv(p)
         self.lost: tuple = ()
         self._hover_share = np.zeros((0, 3))  # lost links' default force (degraded())
         self._hover_bias = np.zeros(3 * system.n)
@@ -181,7 +181,7 @@ class Controller:
         if not lost or any(not 0 <= i < s.n for i in lost):
             raise ValueError(f"lost must name vehicles among 0..{s.n - 1}, got {lost}")
         p = s.allocation
-        full_pinv = _minimum_norm_pinv(p)
+        full_pinv = minimum_norm_pinv(p)
         keep = np.ones(3 * s.n, dtype=bool)
         for i in lost:
             keep[3 * i:3 * i + 3] = False
@@ -542,7 +542,7 @@ class _CompiledLaw:
         return Commands(*out[1:14], payload_jets=out[14:18], link_accel=out[18])
 
 
-def _minimum_norm_pinv(p: np.ndarray) -> np.ndarray:
+def minimum_norm_pinv(p: np.ndarray) -> np.ndarray:
     """``P^T (P P^T)^-1``: the minimum-norm allocation (muid) for a full-rank P."""
     return p.T @ np.linalg.inv(p @ p.T)
 

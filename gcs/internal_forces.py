@@ -32,6 +32,8 @@ import numpy as np
 from protocol.geometry import E3
 from protocol.system import System
 
+from .control import minimum_norm_pinv
+
 # The smallest tension, as a share of the payload's weight over n, for which the measured directions
 # count as a configuration the links hold: below it a link is slack or pushing, and no internal force
 # makes sense of it.
@@ -42,7 +44,7 @@ def null_space_projector(system: System) -> np.ndarray:
     """``I - P^T (P P^T)^-1 P`` (3n, 3n): the part of a payload-frame link force vector that exerts no
     force and no moment on the payload."""
     p = system.allocation
-    return np.eye(p.shape[1]) - p.T @ np.linalg.solve(p @ p.T, p)
+    return np.eye(p.shape[1]) - minimum_norm_pinv(p) @ p
 
 
 def matching_internal_forces(system: System, R0: np.ndarray, q: np.ndarray) -> np.ndarray | None:
